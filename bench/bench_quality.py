@@ -1,5 +1,6 @@
-"""Quality ablation: sptm, sptm+a, sptm+f, tfvpr, supervised on simulated LiDAR (opposite-direction revisits),
-simulated panoramas and the real CARMEN logs (2D laser, real revisits; skipped when ../shared/data is absent)."""
+"""Quality ablation: sptm, sptm+a, sptm+f, tfvpr, supervised and the modality's training-free baseline
+(scancontext for LiDAR and 2D laser, vlad for panoramas) on simulated LiDAR (opposite-direction revisits),
+simulated panoramas and the real CARMEN log (2D laser, real revisits; skipped when ../shared/data is absent)."""
 from __future__ import annotations
 
 import argparse
@@ -12,7 +13,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.bench_scaling import simulated  # noqa: E402
 from bench.common import RESULTS, ROOT, run_cli, save  # noqa: E402
 
-VARIANTS = ("sptm", "sptm+a", "sptm+f", "tfvpr", "supervised")
+VARIANTS = ("sptm", "sptm+a", "sptm+f", "tfvpr", "supervised", "baseline")
+BASELINES = {"lidar": "scancontext", "carmen": "scancontext", "panorama": "vlad"}  # "baseline" per dataset
 CARMEN = ROOT.parent / "shared" / "data" / "carmen" / "fhw-corrected.log.gz"
 
 
@@ -30,6 +32,10 @@ def dataset(spec: str) -> Path | None:
     return simulated(int(size), kind)
 
 
+def resolve(variant: str, spec: str) -> str:
+    return BASELINES[spec.partition(":")[0]] if variant == "baseline" else variant
+
+
 def row(run_dir: Path, variant: str, seconds: float) -> dict:
     m = json.loads((run_dir / "report" / "metrics.json").read_text())
     f = m["final"]
@@ -41,7 +47,7 @@ def row(run_dir: Path, variant: str, seconds: float) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--datasets", nargs="+", default=["lidar:500", "panorama:300", "carmen"])
+    parser.add_argument("--datasets", nargs="+", default=["lidar:300", "panorama:100", "carmen"])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
     parser.add_argument("--epochs", type=int, default=None, help="default: the pipeline default")
     args = parser.parse_args()
@@ -53,7 +59,8 @@ def main() -> None:
             print(f"skipping {spec}: data not present")
             continue
         rows = []
-        for variant in args.variants:
+        order = [resolve(v, spec) for v in VARIANTS]
+        for variant in map(lambda v: resolve(v, spec), args.variants):
             run_dir = ROOT / "runs" / "bench" / f"quality-{spec.replace(':', '-')}-{variant}"
             if run_dir.exists():
                 shutil.rmtree(run_dir)
@@ -65,7 +72,7 @@ def main() -> None:
             print(spec, rows[-1], flush=True)
             done = {r["variant"]: r for r in tables.get(spec, [])}
             done[variant] = rows[-1]
-            tables[spec] = [done[v] for v in VARIANTS if v in done]
+            tables[spec] = [done[v] for v in order if v in done]
             save("quality", {"tables": tables})  # after each run: a cut-short sweep keeps what it measured
     print(RESULTS / "quality.json")
 

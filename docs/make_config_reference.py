@@ -40,6 +40,12 @@ SECTION_INTRO = {
               "candidates for verification.",
     "verify": "+F, second half: the geometric check of candidates (ICP for LiDAR, keypoints + RANSAC for "
               "panoramas) against a per-frame threshold eps_i computed from temporal neighbours.",
+    "baseline": "The training-free baselines, `--variant scancontext` (LiDAR and 2D laser: ring keys searched "
+                "with faiss, a shortlist re-ranked by the column-shift Scan Context distance) and `--variant "
+                "vlad` (panoramas: VLAD over the ORB features ingest keeps, vocabulary and PCA learned on the "
+                "sequence). They replace the train epochs with one describe stage; expand, verify, export and "
+                "evaluate run as for the learned variants. Their *a change reruns* column is planned with that "
+                "variant.",
     "export": "The SLAM-ready files in RUN/export (see docs/formats.md).",
     "evaluate": "Metrics against ground-truth poses (only when the dataset has them): recall@k, heading "
                 "diversity, edge precision.",
@@ -136,13 +142,23 @@ def compress_nodes(node_ids: list[str]) -> str:
     return ", ".join(parts)
 
 
+def planning_variant(section: str, key: str) -> str | None:
+    """The baseline keys only matter to their own variant: plan those with it."""
+    if section != "baseline":
+        return None
+    return "scancontext" if key.startswith("sc_") else "vlad"
+
+
 def reruns_for(section: str, key: str, field, default, baseline: dict[str, str]) -> str:
     from pipeline.config import resolve_config
 
     text = changed_value(section, key, field, default)
     if text is None:
         return "?"
-    keys = plan_keys(resolve_config(overrides=[f"{section}.{key}={text}"]))
+    variant = planning_variant(section, key)
+    if variant is not None:
+        baseline = plan_keys(resolve_config(variant=variant))
+    keys = plan_keys(resolve_config(variant=variant, overrides=[f"{section}.{key}={text}"]))
     changed = [node for node, k in keys.items() if baseline.get(node) != k]
     if not changed:
         return "nothing (not in a cache key)"

@@ -52,7 +52,7 @@ def open_plan(dataset_dir: Path, conf: PipelineConfig):
 
     spec = open_dataset(Path(dataset_dir).resolve())  # absolute: dask workers elsewhere read frames by path
     n_frames, has_poses = dataset_summary(spec)
-    check_config(conf, n_frames, has_poses, spec.root)
+    check_config(conf, n_frames, has_poses, spec.root, spec.modality)
     return spec, build_plan(conf, input_manifest(spec), spec.modality, has_poses)
 
 

@@ -1,6 +1,9 @@
 """The stage graph of one run: which nodes exist, their config slices and upstream artifacts.
 
 ingest -> temporal -> [calibrate] -> per epoch: train -> (expand -> verify -> merge) -> export -> evaluate
+
+A training-free baseline (scancontext, vlad) has one describe node in place of the epochs: its descriptors
+do not change with the labels, so one expand -> verify -> merge pass is all there is to do.
 """
 from __future__ import annotations
 
@@ -13,8 +16,8 @@ from typing import Any
 from pipeline.config import config_slice
 from pipeline.errors import ConfigError, DatasetError
 from pipeline.runner import Node
-from schemas.config import PipelineConfig
-from stages import calibrate, evaluate, expand, export, ingest, merge, temporal, train, verify
+from schemas.config import TRAINING_FREE, PipelineConfig
+from stages import calibrate, describe, evaluate, expand, export, ingest, merge, temporal, train, verify
 
 
 # keys that change how work is split, never its result: kept out of cache keys
@@ -30,8 +33,12 @@ def _node(module, conf: PipelineConfig, deps: dict[str, str] | None = None, epoc
                 conf=sliced, deps=deps or {}, epoch=epoch, unhashed=unhashed, **kw)
 
 
-def check_config(conf: PipelineConfig, n_frames: int, has_poses: bool, dataset_root: Path) -> None:
+def check_config(conf: PipelineConfig, n_frames: int, has_poses: bool, dataset_root: Path, modality: str) -> None:
     """Refuse settings that cannot work on this dataset before anything runs."""
+    needs = TRAINING_FREE.get(conf.run.variant)
+    if needs is not None and needs != modality:
+        raise ConfigError(f"variant '{conf.run.variant}' works on {needs} data and this dataset is {modality} "
+                          f"(use {'vlad' if needs == 'lidar' else 'scancontext'} instead)", where=dataset_root)
     if conf.temporal.source == "ground_truth" and not has_poses:
         raise ConfigError(f"variant '{conf.run.variant}' needs ground-truth poses (poses.txt) and this "
                           "dataset has none", where=dataset_root)
@@ -41,6 +48,16 @@ def check_config(conf: PipelineConfig, n_frames: int, has_poses: bool, dataset_r
     temporal.check_length(n_frames, conf.temporal.window, conf.temporal.negative_factor, dataset_root)
 
 
+def _baseline_slice(conf: PipelineConfig) -> dict:
+    """Only the chosen baseline's own keys (and the seed for vlad's sampling) enter its cache key."""
+    prefix = "sc_" if conf.run.variant == "scancontext" else "vlad_"
+    own = {k: v for k, v in conf.baseline.model_dump().items() if k.startswith(prefix)}
+    extra = {"variant": conf.run.variant, "baseline": own}
+    if conf.run.variant == "vlad":
+        extra["seed"] = conf.run.seed
+    return extra
+
+
 def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_poses: bool) -> list[Node]:
     nodes = [_node(ingest, conf, extra={"modality": modality}, external=input_manifest,
                    publish={"report": "ingest"}),
@@ -48,12 +65,16 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
     labels, model = "temporal", None
     if conf.expand.enabled:
         nodes.append(_node(calibrate, conf, {"frames": "ingest", "labels": "temporal"}, resumable=True))
+    training_free = conf.run.variant in TRAINING_FREE
     epochs = []
-    for e in range(1, conf.run.epochs + 1):
-        deps = {"frames": "ingest", "labels": labels}
-        if model:
-            deps["model"] = model
-        nodes.append(_node(train, conf, deps, epoch=e, extra={"seed": conf.run.seed}))
+    for e in range(1, (1 if training_free else conf.run.epochs) + 1):
+        if training_free:
+            nodes.append(_node(describe, conf, {"frames": "ingest"}, extra=_baseline_slice(conf)))
+        else:
+            deps = {"frames": "ingest", "labels": labels}
+            if model:
+                deps["model"] = model
+            nodes.append(_node(train, conf, deps, epoch=e, extra={"seed": conf.run.seed}))
         model = nodes[-1].id
         epochs.append(model)
         if conf.expand.enabled:

@@ -6,7 +6,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-VARIANTS = ("tfvpr", "sptm", "sptm+a", "sptm+f", "supervised")
+VARIANTS = ("tfvpr", "sptm", "sptm+a", "sptm+f", "supervised", "scancontext", "vlad")
+# training-free baselines: a fixed descriptor replaces the trained network (one describe pass, no epochs)
+TRAINING_FREE = {"scancontext": "lidar", "vlad": "panorama"}
 
 
 class Section(BaseModel):
@@ -16,8 +18,9 @@ class Section(BaseModel):
 class RunConfig(Section):
     seed: int = Field(0, description="seed of every random choice (sampling, init, augmentation)")
     epochs: int = Field(3, ge=1, description="training epochs E (train -> expand -> verify -> merge per epoch)")
-    variant: Literal["tfvpr", "sptm", "sptm+a", "sptm+f", "supervised"] = Field(
-        "tfvpr", description="preset: tfvpr = sptm+a+f; supervised uses ground-truth poses (upper bound)")
+    variant: Literal["tfvpr", "sptm", "sptm+a", "sptm+f", "supervised", "scancontext", "vlad"] = Field(
+        "tfvpr", description="preset: tfvpr = sptm+a+f; supervised uses ground-truth poses (upper bound); "
+        "scancontext (LiDAR / 2D laser) and vlad (panoramas) are training-free baselines")
     executor: Literal["local", "dask"] = Field("local", description="where ingest and verify work runs")
     scheduler: str = Field("", description="dask scheduler address (tcp://host:8786); empty = a LocalCluster")
     workers: int = Field(2, ge=1, description="parallel worker processes (local) or LocalCluster workers")
@@ -106,6 +109,15 @@ class VerifyConfig(Section):
     shard_pairs: int = Field(256, ge=1, description="pairs per parallel task; finished shards survive a kill")
 
 
+class BaselineConfig(Section):
+    sc_shortlist: int = Field(25, ge=1, description="scancontext: ring-key neighbours (faiss) re-ranked by "
+                              "column-shift distance; farther ranks keep the ring-key order")
+    vlad_clusters: int = Field(64, ge=2, description="vlad: vocabulary size (k-means on the sequence's ORB features)")
+    vlad_dim: int = Field(256, ge=8, description="vlad: PCA dimension of the descriptor (capped at frames - 1)")
+    vlad_train_features: int = Field(32_000, ge=100, description="vlad: features sampled to learn the vocabulary")
+    vlad_kmeans_iterations: int = Field(20, ge=1, description="vlad: k-means iterations")
+
+
 class ExportConfig(Section):
     group_size: int = Field(8, ge=2, description="G: DeepMapping2 group size (column 0 = the frame)")
     information_scale: float = Field(100.0, gt=0, description="g2o information = scale * verification score")
@@ -125,6 +137,7 @@ class PipelineConfig(Section):
     train: TrainConfig = TrainConfig()
     expand: ExpandConfig = ExpandConfig()
     verify: VerifyConfig = VerifyConfig()
+    baseline: BaselineConfig = BaselineConfig()
     export: ExportConfig = ExportConfig()
     evaluate: EvaluateConfig = EvaluateConfig()
 
@@ -136,4 +149,7 @@ VARIANT_PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "sptm+f": {"train": {"augment": False}, "expand": {"enabled": True}, "temporal": {"source": "temporal"}},
     "tfvpr": {"train": {"augment": True}, "expand": {"enabled": True}, "temporal": {"source": "temporal"}},
     "supervised": {"train": {"augment": True}, "expand": {"enabled": False}, "temporal": {"source": "ground_truth"}},
+    # fixed descriptors; their feature neighbours are still verified and exported like the learned ones
+    "scancontext": {"expand": {"enabled": True}, "temporal": {"source": "temporal"}},
+    "vlad": {"expand": {"enabled": True}, "temporal": {"source": "temporal"}},
 }

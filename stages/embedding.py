@@ -21,6 +21,9 @@ def embed_dataset(model_dir: Path, dataset_dir: Path, out: Path, batch: int = 64
     from stages.readers import load_frame, open_dataset
     from stages.training import embed
 
+    if (Path(model_dir) / "baseline.json").is_file():
+        raise DatasetError("this model folder holds a training-free baseline (scancontext / vlad); `embed` needs "
+                           "the trained network of a learned variant", where=model_dir)
     model, extra = load_model(model_dir)
     spec = open_dataset(dataset_dir)
     if spec.modality != extra["modality"]:

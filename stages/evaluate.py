@@ -14,7 +14,7 @@ SECTIONS = ("evaluate",)
 KS = (1, 5, 10)
 
 
-def retrieval_metrics(descriptors: np.ndarray, gt: tuple, yaws: np.ndarray, runs: np.ndarray,
+def retrieval_metrics(descriptors, gt: tuple, yaws: np.ndarray, runs: np.ndarray,
                       exclude_window: int) -> dict:
     from stages.metrics import heading_diversity, recall_at_k, retrieve
 
@@ -33,6 +33,7 @@ def _scalars(d: dict) -> dict:
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     from stages import report
+    from stages.describe import load_descriptors
     from stages.metrics import edge_precision, ground_truth_neighbours, revisit_coverage
 
     cfg = conf["evaluate"]
@@ -47,7 +48,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     epoch_rows = []
     final = None
     for e in epochs:
-        desc = np.load(inputs[f"epoch{e}"] / "descriptors.npy")
+        desc = load_descriptors(inputs[f"epoch{e}"])
         final = retrieval_metrics(desc, gt, yaws, runs, cfg["exclude_window"])
         row = {"epoch": e, **{f"recall@{k}": final["recall"][f"recall@{k}"] for k in KS},
                "hd_mean": final["hd"]["hd_mean"], "hd_mean_diverse_gt": final["hd"]["hd_mean_diverse_gt"]}

@@ -1,4 +1,4 @@
-"""Expand: embed with the epoch's model (done by train), faiss top-k, candidates under tau_i."""
+"""Expand: the epoch's embedding (made by train, or describe for a baseline), faiss top-k, candidates under tau_i."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,11 +18,13 @@ CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("featu
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg = conf["expand"]
-    descriptors = np.load(inputs["model"] / "descriptors.npy", mmap_mode="r")
+    from stages.describe import load_descriptors
+
+    descriptors = load_descriptors(inputs["model"])
     sets, decisions = load_labels(inputs["labels"])
     n = len(descriptors)
     decided = (decisions.column("src").to_numpy() * n + decisions.column("dst").to_numpy()).astype(np.int64)
-    found = feature_candidates(np.asarray(descriptors), sets["temporal"], sets["nonneg"], top_k=cfg["top_k"],
+    found = feature_candidates(descriptors, sets["temporal"], sets["nonneg"], top_k=cfg["top_k"],
                                tau_rule=cfg["tau_rule"], max_per_frame=cfg["max_candidates_per_frame"],
                                exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"],
                                chunk=cfg["chunk_frames"], progress=env.progress)

@@ -98,25 +98,35 @@ def write_formats(export_dir: Path, formats: tuple[str, ...], frames: pa.Table, 
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
-    from stages.nets import save_model
+    from stages.describe import SPACE_FILE, load_descriptors
 
     frames_dir = inputs["frames"]
     meta = json.loads((frames_dir / "meta.json").read_text())
     frames = pq.read_table(frames_dir / "frames.parquet")
-    descriptors = np.load(inputs["model"] / "descriptors.npy")
+    descriptors = load_descriptors(inputs["model"])
     sets, decisions = load_labels(inputs["labels"])
     edges = build_edges(frames.num_rows, descriptors, sets, decisions, conf["expand"])
     poses = np.load(frames_dir / "poses.npy") if (frames_dir / "poses.npy").is_file() else None
     export_dir = out / "export"
     export_dir.mkdir()
     write_formats(export_dir, FORMATS, frames, edges, poses, meta, conf)
-    np.save(export_dir / "descriptors.npy", descriptors.astype(np.float32))
+    np.save(export_dir / "descriptors.npy", np.asarray(getattr(descriptors, "vectors", descriptors), np.float32))
     if poses is not None:  # the initial trajectory behind the g2o vertices, for `export --format g2o`
         np.save(export_dir / "trajectory.npy", poses)
     # the trained network plus what is needed to preprocess a new sequence the same way
     model_dir = out / "model"
-    model, _ = _rebuild(inputs["model"])
-    save_model(model_dir, model, {"modality": meta["modality"], "ingest": conf["ingest"]})
+    extra = {"modality": meta["modality"], "ingest": conf["ingest"]}
+    if (inputs["model"] / SPACE_FILE).is_file():  # a training-free baseline: its learned parts, if any
+        model_dir.mkdir()
+        for name in (SPACE_FILE, "vocabulary.npy", "pca.npz"):
+            if (inputs["model"] / name).is_file():
+                shutil.copyfile(inputs["model"] / name, model_dir / name)
+        (model_dir / "baseline.json").write_text(json.dumps(extra, indent=2))
+    else:
+        from stages.nets import save_model
+
+        model, _ = _rebuild(inputs["model"])
+        save_model(model_dir, model, extra)
     kinds = edges.column("kind").to_numpy(zero_copy_only=False)
     return {"edges": edges.num_rows, **{k: int((kinds == k).sum()) for k in ("temporal", "verified", "retrieved")}}
 

@@ -113,13 +113,18 @@ def ground_truth_neighbours(positions, radius: float, exclude_window: int, runs=
 def retrieve(descriptors, k: int, exclude_window: int, runs=None) -> tuple[np.ndarray, np.ndarray]:
     """Top-k nearest frames in descriptor space (faiss IndexFlatL2), best first.
 
-    Skips the frame itself and its temporal window (same run, |i - j| <= exclude_window). Returns
-    (N, k) int64 indices and (N, k) float32 L2 distances (not squared); rows with fewer than k
-    admissible frames are padded with index -1 and distance inf.
+    `descriptors` is an (N, D) array or a neighbours.DescriptorSpace (a shortlist re-ranked by an exact
+    distance, e.g. Scan Context). Skips the frame itself and its temporal window (same run,
+    |i - j| <= exclude_window). Returns (N, k) int64 indices and (N, k) float32 distances (L2, not
+    squared, or the re-ranker's; inf past its shortlist); rows with fewer than k admissible frames are
+    padded with index -1 and distance inf.
     """
     import faiss
 
-    x = np.ascontiguousarray(np.asarray(descriptors, dtype=np.float32))
+    from stages.neighbours import as_space
+
+    space = as_space(descriptors)
+    x = np.ascontiguousarray(np.asarray(space.vectors, dtype=np.float32))
     if x.ndim != 2:
         raise ValueError(f"descriptors must be (N, D), got {x.shape}")
     n, dim = x.shape
@@ -130,6 +135,28 @@ def retrieve(descriptors, k: int, exclude_window: int, runs=None) -> tuple[np.nd
     out_dist = np.full((n, k), np.inf, dtype=np.float32)
     if n == 0 or k <= 0:
         return out_idx, out_dist
+    if not np.all(np.isfinite(x)):
+        raise ValueError("descriptors contain NaN or inf")
+    # at most 2w + 1 results (self and the window) get dropped, so this many always suffice
+    width = max(k, space.fetch)
+    fetch = min(n, width + 2 * window + 1)
+    index = faiss.IndexFlatL2(dim)
+    index.add(x)
+    sq_dist, idx = index.search(x, fetch)
+    idx = idx.astype(np.int64)
+    rows = np.arange(n, dtype=np.int64)[:, None]
+    valid = idx >= 0
+    safe = np.where(valid, idx, 0)
+    valid &= ~_temporally_excluded(np.broadcast_to(rows, idx.shape), safe, runs, window)
+    # move admissible results to the front, keeping their rank order (stable sort)
+    order = np.argsort(~valid, axis=1, kind="stable")[:, :width]
+    take_ok = np.take_along_axis(valid, order, axis=1)
+    take_idx = np.where(take_ok, np.take_along_axis(idx, order, axis=1), -1)
+    take_dist = np.where(take_ok, np.sqrt(np.maximum(np.take_along_axis(sq_dist, order, axis=1), 0.0)), np.inf)
+    take_idx, take_dist = space.ranked(rows[:, 0], take_idx, take_dist.astype(np.float32), k)
+    out_idx[:, :take_idx.shape[1]] = take_idx
+    out_dist[:, :take_idx.shape[1]] = take_dist
+    return out_idx, out_dist
     if not np.all(np.isfinite(x)):
         raise ValueError("descriptors contain NaN or inf")
     # at most 2w + 1 results (self and the window) get dropped, so this many always suffice

@@ -4,19 +4,62 @@ Search is chunked over queries so memory stays bounded (N = 100k); an exact flat
 `exact_max_frames`, HNSW above (sub-linear search, approximate)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Callable
+
 import numpy as np
 
 from stages.labels import CSR, csr_contains, csr_pairs
 
 
-def knn(descriptors: np.ndarray, k: int, exact_max_frames: int = 50_000, chunk: int = 4096,
+@dataclass(frozen=True)
+class DescriptorSpace:
+    """What retrieval searches: `vectors` under L2 (learned descriptors, VLAD), or, with `rerank`, a
+    shortlist of L2 neighbours of the vectors re-ranked by an exact pair distance (Scan Context: ring keys,
+    then the column-shift distance). Every function here takes either this or a plain (N, D) array."""
+    vectors: np.ndarray
+    rerank: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    shortlist: int = 0
+
+    def __len__(self) -> int:
+        return len(self.vectors)
+
+    @property
+    def fetch(self) -> int:
+        """Vector neighbours needed per query before re-ranking (at least this many)."""
+        return self.shortlist if self.rerank is not None else 0
+
+    def ranked(self, rows: np.ndarray, idx: np.ndarray, dist: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Cut front-packed neighbour rows (-1 padded, vector order) to k columns, best first. With a
+        re-ranker the first `shortlist` columns are re-ordered by the exact distance; later ones keep the
+        vector order and get distance inf (they have no exact distance)."""
+        if self.rerank is None:
+            return idx[:, :k], dist[:, :k]
+        s = min(self.shortlist, idx.shape[1])
+        head, tail = idx[:, :s], idx[:, s:]
+        exact = np.full(head.shape, np.inf, dtype=np.float32)
+        ok = head >= 0
+        exact[ok] = self.rerank(np.broadcast_to(np.asarray(rows)[:, None], head.shape)[ok], head[ok])
+        order = np.argsort(exact, axis=1, kind="stable")
+        head, exact = np.take_along_axis(head, order, axis=1), np.take_along_axis(exact, order, axis=1)
+        idx = np.concatenate([head, tail], axis=1)[:, :k]
+        dist = np.concatenate([exact, np.full(tail.shape, np.inf, dtype=np.float32)], axis=1)[:, :k]
+        return idx, dist
+
+
+def as_space(descriptors) -> DescriptorSpace:
+    return descriptors if isinstance(descriptors, DescriptorSpace) else DescriptorSpace(np.asarray(descriptors))
+
+
+def knn(descriptors, k: int, exact_max_frames: int = 50_000, chunk: int = 4096,
         progress=None) -> tuple[np.ndarray, np.ndarray]:
-    """(N, k) neighbour indices (-1 padded) and L2 distances, self excluded."""
+    """(N, k) neighbour indices (-1 padded) and distances (L2, or the re-ranker's), self excluded."""
     import faiss
 
-    x = np.ascontiguousarray(descriptors, dtype=np.float32)
+    space = as_space(descriptors)
+    x = np.ascontiguousarray(space.vectors, dtype=np.float32)
     n, dim = x.shape
-    k_search = min(k + 1, n)
+    k_search = min(max(k, space.fetch) + 1, n)
     if n <= exact_max_frames:
         index = faiss.IndexFlatL2(dim)
     else:
@@ -32,19 +75,25 @@ def knn(descriptors: np.ndarray, k: int, exact_max_frames: int = 50_000, chunk: 
         dist, idx = index.search(x[start:stop], k_search)
         rows = np.arange(start, stop)[:, None]
         not_self = (idx != rows) & (idx >= 0)
-        # keep the first k non-self hits of each row, in distance order
-        order = np.argsort(~not_self, axis=1, kind="stable")[:, :k]
+        # keep the non-self hits of each row, in distance order
+        order = np.argsort(~not_self, axis=1, kind="stable")[:, :max(k, space.fetch)]
         idx = np.take_along_axis(idx, order, axis=1)
         dist = np.take_along_axis(dist, order, axis=1)
         ok = np.take_along_axis(not_self, order, axis=1)
+        idx, dist = space.ranked(rows[:, 0], np.where(ok, idx, -1), np.where(ok, np.sqrt(np.maximum(dist, 0)), np.inf), k)
         width = idx.shape[1]
-        indices[start:stop, :width] = np.where(ok, idx, -1)
-        distances[start:stop, :width] = np.where(ok, np.sqrt(np.maximum(dist, 0)), np.inf)
+        indices[start:stop, :width] = idx
+        distances[start:stop, :width] = dist
     return indices, distances
 
 
-def pair_distances(descriptors: np.ndarray, rows: np.ndarray, cols: np.ndarray, chunk: int = 65536) -> np.ndarray:
-    """L2 distance of each (row, col) pair, in chunks: N = 100k with 10 neighbours would be 2 GB at once."""
+def pair_distances(descriptors, rows: np.ndarray, cols: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    """Distance of each (row, col) pair (L2, or the re-ranker's exact one), in chunks: N = 100k with 10
+    neighbours would be 2 GB at once."""
+    space = as_space(descriptors)
+    if space.rerank is not None:
+        return np.asarray(space.rerank(np.asarray(rows), np.asarray(cols)), dtype=np.float32)
+    descriptors = space.vectors
     out = np.empty(len(rows), dtype=np.float32)
     for start in range(0, len(rows), chunk):
         a = descriptors[rows[start:start + chunk]].astype(np.float32)
@@ -53,7 +102,7 @@ def pair_distances(descriptors: np.ndarray, rows: np.ndarray, cols: np.ndarray, 
     return out
 
 
-def temporal_thresholds(descriptors: np.ndarray, temporal: CSR, rule: str) -> np.ndarray:
+def temporal_thresholds(descriptors, temporal: CSR, rule: str) -> np.ndarray:
     """tau_i = max | min | mean descriptor distance from i to its temporal neighbours (nan when none)."""
     rows, cols = csr_pairs(temporal)
     d = pair_distances(descriptors, rows, cols)
@@ -75,7 +124,7 @@ def temporal_thresholds(descriptors: np.ndarray, temporal: CSR, rule: str) -> np
     return tau
 
 
-def feature_candidates(descriptors: np.ndarray, temporal: CSR, not_negative: CSR, *, top_k: int,
+def feature_candidates(descriptors, temporal: CSR, not_negative: CSR, *, top_k: int,
                        tau_rule: str, max_per_frame: int, exclude_codes: np.ndarray | None = None,
                        exact_max_frames: int = 50_000, chunk: int = 4096, progress=None) -> dict:
     """Non-temporal neighbours closer than tau_i ("closer than at least one temporal neighbour" for max).
