@@ -13,14 +13,22 @@ import pyarrow.parquet as pq
 from stages.labels import load_labels
 from stages.paircheck import FrameStore, pairs_array, run_sharded
 
-VERSION = 1
+VERSION = 2  # 2: failed temporal checks no longer lower eps_i
 SECTIONS = ("verify",)
 
 RULES = {"min": np.min, "mean": np.mean, "median": np.median, "max": np.max}
 
 
-def per_frame_thresholds(n: int, src: np.ndarray, dst: np.ndarray, scores: np.ndarray, rule: str) -> np.ndarray:
-    """eps_i = rule over the scores of every checked pair touching i (nan when i has none)."""
+def per_frame_thresholds(n: int, src: np.ndarray, dst: np.ndarray, scores: np.ndarray, rule: str,
+                         ok: np.ndarray | None = None) -> np.ndarray:
+    """eps_i = rule over the scores of the checked pairs touching i (nan when i has none).
+
+    Checks with ok False are left out: a failed check (too few points, no convergence) says nothing about
+    what "same place" scores like, and counting it as 0 dragged eps_i down until aliased pairs passed on
+    sparse 2D laser scans."""
+    if ok is not None:
+        ok = np.asarray(ok, dtype=bool)
+        src, dst, scores = np.asarray(src)[ok], np.asarray(dst)[ok], np.asarray(scores)[ok]
     reduce = RULES[rule]
     rows = np.concatenate([src, dst])
     vals = np.concatenate([scores, scores]).astype(np.float64)
@@ -45,10 +53,10 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     pairs = pairs_array(rows[upper], indices[upper])
     table = run_sharded(store, pairs, cfg, out / "shards", env.executor, env.progress, "temporal pairs")
     n = len(indptr) - 1
+    ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     eps = per_frame_thresholds(n, table.column("src").to_numpy(), table.column("dst").to_numpy(),
-                               table.column("score").to_numpy(zero_copy_only=False), cfg["eps_rule"])
+                               table.column("score").to_numpy(zero_copy_only=False), cfg["eps_rule"], ok=ok)
     np.save(out / "eps.npy", eps)
     pq.write_table(table, out / "temporal_checks.parquet")
-    ok = table.column("ok").to_numpy(zero_copy_only=False)
     return {"temporal_pairs": len(pairs), "ok_share": float(ok.mean()) if len(ok) else 0.0,
             "eps_median": float(np.nanmedian(eps)) if np.isfinite(eps).any() else None}

@@ -69,6 +69,15 @@ def test_eps_rules():
     assert per_frame_thresholds(4, src, dst, scores, "median")[:3].tolist() == pytest_approx([0.7, 0.8, 0.6])
 
 
+def test_failed_checks_do_not_lower_eps():
+    # frame 0: one good temporal check (0.9) and one that failed (score 0): eps_0 is the good one alone
+    src, dst, scores, ok = np.array([0, 0, 1]), np.array([1, 2, 2]), np.array([0.9, 0.0, 0.7]), [True, False, True]
+    eps = per_frame_thresholds(4, src, dst, scores, "mean", ok=ok)
+    assert eps[:3].tolist() == pytest_approx([0.9, 0.8, 0.7])
+    assert per_frame_thresholds(4, src, dst, scores, "mean")[0] == pytest_approx(0.45)
+    assert np.isnan(per_frame_thresholds(3, src, dst, scores, "mean", ok=[False] * 3)).all()
+
+
 def pytest_approx(values):
     import pytest
 
