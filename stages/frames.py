@@ -14,6 +14,7 @@ _VOXEL_PASSES = 5  # at most this many tries of the voxel size that spreads the 
 
 
 def _xyz(points) -> np.ndarray:
+    """The finite points of a cloud as float64 (M, 3); extra columns (intensity) dropped."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"points must be (M, 3), got shape {pts.shape}")
@@ -29,6 +30,13 @@ def _voxel_representatives(pts: np.ndarray, origin: np.ndarray, dims_span: np.nd
     return np.unique(keys, return_index=True)[1]
 
 
+def _check_network_args(n_points: int, min_range: float, max_range: float) -> None:
+    if n_points < 1:
+        raise ValueError("n_points must be >= 1")
+    if not 0 <= min_range < max_range:
+        raise ValueError("need 0 <= min_range < max_range")
+
+
 def cloud_network_input(points, n_points: int, min_range: float, max_range: float, seed: int) -> np.ndarray:
     """Exactly n_points points within [min_range, max_range] of the sensor, scaled by 1/max_range.
 
@@ -37,12 +45,17 @@ def cloud_network_input(points, n_points: int, min_range: float, max_range: floa
     then a random choice of n_points voxels, or all voxels topped up with other random points.
     Fewer points than needed: all of them plus random repeats. None: zeros. Deterministic for a seed.
     """
-    if n_points < 1:
-        raise ValueError("n_points must be >= 1")
-    if not 0 <= min_range < max_range:
-        raise ValueError("need 0 <= min_range < max_range")
+    _check_network_args(n_points, min_range, max_range)  # before the points, as always
     pts = _xyz(points)
-    r = np.linalg.norm(pts, axis=1)
+    return network_input_of_finite(pts, np.linalg.norm(pts, axis=1), n_points, min_range, max_range, seed)
+
+
+def network_input_of_finite(pts: np.ndarray, r: np.ndarray, n_points: int, min_range: float, max_range: float,
+                            seed: int) -> np.ndarray:
+    """cloud_network_input of finite float64 (M, 3) points `pts` (as _xyz gives them) with their ranges `r`.
+
+    Ingest computes both once per frame and shares them with cloud_for_verification (same numbers)."""
+    _check_network_args(n_points, min_range, max_range)
     pts = pts[(r >= min_range) & (r <= max_range)]
     m = len(pts)
     rng = np.random.default_rng(seed)
@@ -84,10 +97,17 @@ def cloud_for_verification(points, voxel: float, max_range: float, normal_radius
     3D scans: open3d normals (hybrid radius / max-nn search). 2D scans (all z = 0): normals in the
     plane from PCA of 2D neighbours, so point-to-plane ICP constrains x, y and yaw.
     """
+    pts = _xyz(points)
+    return verification_cloud_of_finite(pts, np.linalg.norm(pts, axis=1), voxel, max_range, normal_radius,
+                                        normal_max_nn)
+
+
+def verification_cloud_of_finite(pts: np.ndarray, r: np.ndarray, voxel: float, max_range: float,
+                                 normal_radius: float, normal_max_nn: int) -> tuple[np.ndarray, np.ndarray]:
+    """cloud_for_verification of finite float64 points `pts` with their ranges `r` (see network_input_of_finite)."""
     import open3d as o3d
 
-    pts = _xyz(points)
-    pts = pts[np.linalg.norm(pts, axis=1) <= max_range]
+    pts = pts[r <= max_range]
     empty = np.zeros((0, 3), dtype=np.float32)
     if len(pts) == 0:
         return empty, empty.copy()

@@ -126,6 +126,66 @@ def _unique_seeds(yaw_seeds) -> list[float]:
     return seeds or [0.0, math.pi / 2, math.pi, -math.pi / 2]
 
 
+class PreparedCloud:
+    """One downsampled cloud with normals, cleaned once; the open3d clouds ICP uses are built on first use.
+
+    A frame takes part in many pairs of a verify shard (as SRC in some, DST in others): check_shard keeps
+    one PreparedCloud per frame, so cleaning, subsampling and the numpy -> open3d copies happen once per
+    frame instead of once per pair. The clouds are the same arrays either way: results are identical."""
+
+    def __init__(self, xyz, normals):
+        self._raw = (xyz, normals)
+        cleaned = _clean_cloud(xyz, normals, "cloud")
+        self.malformed = isinstance(cleaned, str)
+        self.xyz, self.normals = (np.zeros((0, 3)), np.zeros((0, 3))) if self.malformed else cleaned
+        self._flat: bool | None = None
+        self._clouds: dict[str, o3d.geometry.PointCloud] = {}
+        self._flat_xyz: np.ndarray | None = None
+        self._flat_normals: np.ndarray | None = None
+
+    def reason(self, name: str) -> str:
+        """The rejection reason of a malformed cloud, naming it as the caller does ("src" / "dst")."""
+        return _clean_cloud(*self._raw, name)
+
+    @property
+    def flat(self) -> bool:
+        if self._flat is None:
+            self._flat = bool(np.ptp(self.xyz[:, 2]) <= PLANAR_Z_TOLERANCE)
+        return self._flat
+
+    def _planar_arrays(self, with_normals: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The flat-scan variant: z set to 0 and, for a target, in-plane normals."""
+        if self._flat_xyz is None:
+            self._flat_xyz = self.xyz.copy()
+            self._flat_xyz[:, 2] = 0.0
+        if with_normals and self._flat_normals is None:
+            self._flat_normals = _planar_normals(self._flat_xyz, self.normals)
+        return self._flat_xyz, (self._flat_normals if with_normals else self.normals)
+
+    def cloud(self, role: str, planar: bool) -> o3d.geometry.PointCloud:
+        """role: target | coarse_target (with normals) | coarse_source | fine_source (points only)."""
+        key = f"{role}/{planar}"
+        found = self._clouds.get(key)
+        if found is None:
+            if planar:  # a source only gives its points to ICP: no normals needed
+                xyz, normals = self._planar_arrays(with_normals=not role.endswith("source"))
+            else:
+                xyz, normals = self.xyz, self.normals
+            if role == "target":
+                found = _cloud(xyz, normals)
+            elif role == "coarse_target":
+                found = self.cloud("target", planar) if len(xyz) <= COARSE_TARGET_MAX_POINTS else _cloud(
+                    _subsample(xyz, COARSE_TARGET_MAX_POINTS), _subsample(normals, COARSE_TARGET_MAX_POINTS))
+            elif role == "coarse_source":
+                found = _cloud(_subsample(xyz, COARSE_MAX_POINTS))
+            elif role == "fine_source":
+                found = _cloud(_subsample(xyz, FINE_MAX_POINTS))
+            else:
+                raise ValueError(f"unknown cloud role {role!r}")
+            self._clouds[key] = found
+        return found
+
+
 def register_lidar_pair(src_xyz, src_normals, dst_xyz, dst_normals, yaw_seeds: list[float], *,
                         max_correspondence: float = 1.0, iterations: int = 30, min_points: int = 50) -> dict:
     """Register SRC onto DST (both downsampled, with normals) starting from each yaw seed.
@@ -139,31 +199,27 @@ def register_lidar_pair(src_xyz, src_normals, dst_xyz, dst_normals, yaw_seeds: l
     Seeds are radians of the rotation of SRC into DST, as yaw_seeds_from_scan_context(sc_src, sc_dst)
     returns them; an empty list means four seeds 90 degrees apart. Non-finite points are dropped.
     """
-    cleaned_src = _clean_cloud(src_xyz, src_normals, "src")
-    cleaned_dst = _clean_cloud(dst_xyz, dst_normals, "dst")
-    for cleaned in (cleaned_src, cleaned_dst):
-        if isinstance(cleaned, str):
-            return _rejected(cleaned)
-    (src, src_n), (dst, dst_n) = cleaned_src, cleaned_dst
+    return register_prepared(PreparedCloud(src_xyz, src_normals), PreparedCloud(dst_xyz, dst_normals),
+                             yaw_seeds, max_correspondence=max_correspondence, iterations=iterations,
+                             min_points=min_points)
+
+
+def register_prepared(source: PreparedCloud, target_cloud: PreparedCloud, yaw_seeds: list[float], *,
+                      max_correspondence: float = 1.0, iterations: int = 30, min_points: int = 50) -> dict:
+    """register_lidar_pair on clouds prepared once (PreparedCloud), e.g. reused across the pairs of a shard."""
+    for cleaned, name in ((source, "src"), (target_cloud, "dst")):
+        if cleaned.malformed:
+            return _rejected(cleaned.reason(name))
+    src, dst = source.xyz, target_cloud.xyz
     if len(src) < min_points or len(dst) < min_points:
         return _rejected(f"too few points (src {len(src)}, dst {len(dst)}, need {min_points})")
 
-    planar = np.ptp(src[:, 2]) <= PLANAR_Z_TOLERANCE and np.ptp(dst[:, 2]) <= PLANAR_Z_TOLERANCE
-    z_offset = 0.0
-    if planar:
-        z_offset = float(dst[:, 2].mean() - src[:, 2].mean())
-        src, dst = src.copy(), dst.copy()
-        src[:, 2] = 0.0
-        dst[:, 2] = 0.0
-        dst_n = _planar_normals(dst, dst_n)
-
-    target = _cloud(dst, dst_n)
-    coarse_target = target
-    if len(dst) > COARSE_TARGET_MAX_POINTS:
-        coarse_target = _cloud(_subsample(dst, COARSE_TARGET_MAX_POINTS),
-                               _subsample(dst_n, COARSE_TARGET_MAX_POINTS))
-    coarse_source = _cloud(_subsample(src, COARSE_MAX_POINTS))
-    fine_source = _cloud(_subsample(src, FINE_MAX_POINTS))
+    planar = source.flat and target_cloud.flat
+    z_offset = float(dst[:, 2].mean() - src[:, 2].mean()) if planar else 0.0
+    target = target_cloud.cloud("target", planar)
+    coarse_target = target_cloud.cloud("coarse_target", planar)
+    coarse_source = source.cloud("coarse_source", planar)
+    fine_source = source.cloud("fine_source", planar)
 
     # Rank the seeds by the truncated quadratic score mean(max(0, 1 - d^2 / D^2)) of their last coarse
     # pass, which is fitness * (1 - rmse^2 / D^2): overlap counts, but so does how tight it is.
@@ -210,13 +266,19 @@ def yaw_seeds_from_scan_context(sc_src: np.ndarray, sc_dst: np.ndarray, extra: i
     chosen_shifts = [best]
     seeds = [shift_to_yaw(best, sectors), _wrap(shift_to_yaw(best, sectors) + math.pi)]
     chosen_shifts.append((best + sectors // 2) % sectors)
-    is_local_min = (distances <= np.roll(distances, 1)) & (distances <= np.roll(distances, -1))
-    for shift in order[1:]:
+    if extra <= 0:
+        return seeds
+    # distances[s] <= both circular neighbours (np.roll by +1 and -1, without the two copies)
+    previous = np.concatenate((distances[-1:], distances[:-1]))
+    following = np.concatenate((distances[1:], distances[:1]))
+    is_local_min = ((distances <= previous) & (distances <= following)).tolist()
+    for shift in order[1:].tolist():
         if len(seeds) >= 2 + extra:
             break
-        shift = int(shift)
+        if not is_local_min[shift]:
+            continue
         gap = min(min(abs(shift - c), sectors - abs(shift - c)) for c in chosen_shifts)
-        if is_local_min[shift] and gap >= 3:
+        if gap >= 3:
             chosen_shifts.append(shift)
             seeds.append(shift_to_yaw(shift, sectors))
     return seeds

@@ -22,12 +22,15 @@ SECTIONS = ("ingest",)
 
 
 def _prepare_lidar(raw: np.ndarray, index: int, p: dict) -> dict:
-    from stages.frames import cloud_for_verification, cloud_network_input
+    from stages.frames import _xyz, network_input_of_finite, verification_cloud_of_finite
     from stages.scancontext import scan_context
 
-    net = cloud_network_input(raw, p["lidar_points"], p["min_range"], p["max_range"], seed=index)
-    xyz, normals = cloud_for_verification(raw, p["verify_voxel"], p["max_range"], p["normal_radius"],
-                                          p["normal_max_nn"])
+    # cloud_network_input and cloud_for_verification, sharing the finite points and their ranges
+    pts = _xyz(raw)
+    ranges = np.linalg.norm(pts, axis=1)
+    net = network_input_of_finite(pts, ranges, p["lidar_points"], p["min_range"], p["max_range"], seed=index)
+    xyz, normals = verification_cloud_of_finite(pts, ranges, p["verify_voxel"], p["max_range"], p["normal_radius"],
+                                                p["normal_max_nn"])
     sc = scan_context(raw, p["sc_rings"], p["sc_sectors"], p["max_range"])
     return {"net": net, "a": xyz.astype(np.float32), "b": normals.astype(np.float32), "sc": sc}
 

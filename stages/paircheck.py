@@ -59,7 +59,14 @@ def check_shard(task: dict) -> pa.Table:
     if task["modality"] == "lidar":
         import open3d as o3d
 
-        from stages.icp import register_lidar_pair, yaw_seeds_from_scan_context
+        from stages.icp import PreparedCloud, register_prepared, yaw_seeds_from_scan_context
+
+        prepared: dict[int, PreparedCloud] = {}  # a frame is in several pairs: cleaned and converted once
+
+        def cloud(i: int) -> PreparedCloud:
+            if i not in prepared:
+                prepared[i] = PreparedCloud(frames[i][0], frames[i][1])
+            return prepared[i]
 
         # open3d's ICP sums its normal equations in TBB reductions whose order depends on thread timing:
         # with several threads the same pair gives poses differing in the last bits from run to run, and a
@@ -74,12 +81,9 @@ def check_shard(task: dict) -> pa.Table:
     for a, b in pairs:
         a, b = int(a), int(b)
         if task["modality"] == "lidar":
-            xyz_a, nrm_a, sc_a = frames[a]
-            xyz_b, nrm_b, sc_b = frames[b]
-            seeds = yaw_seeds_from_scan_context(sc_b, sc_a, extra=params["yaw_seeds_extra"])
-            res = register_lidar_pair(xyz_b, nrm_b, xyz_a, nrm_a, seeds,
-                                      max_correspondence=params["max_correspondence"],
-                                      iterations=params["icp_iterations"], min_points=params["min_points"])
+            seeds = yaw_seeds_from_scan_context(frames[b][2], frames[a][2], extra=params["yaw_seeds_extra"])
+            res = register_prepared(cloud(b), cloud(a), seeds, max_correspondence=params["max_correspondence"],
+                                    iterations=params["icp_iterations"], min_points=params["min_points"])
             score, rmse, inliers = res.get("fitness", 0.0), res.get("rmse", np.nan), -1
         else:
             xy_a, desc_a = frames[a]

@@ -11,6 +11,8 @@ Conventions (shared by every function here):
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -49,9 +51,20 @@ def ring_key(sc: np.ndarray) -> np.ndarray:
     return np.asarray(sc, dtype=np.float32).mean(axis=1)
 
 
+@functools.lru_cache(maxsize=8)
 def _diagonal_index(sectors: int) -> np.ndarray:
     # index[s, j] = column of the candidate that lands on query column j after a roll by s
-    return (np.arange(sectors)[None, :] - np.arange(sectors)[:, None]) % sectors
+    index = (np.arange(sectors)[None, :] - np.arange(sectors)[:, None]) % sectors
+    index.setflags(write=False)
+    return index
+
+
+@functools.lru_cache(maxsize=8)
+def _diagonal_flat_index(sectors: int) -> np.ndarray:
+    # the same as a flat index into a (sectors, sectors) gram matrix: gram.ravel()[flat[s, j]] = gram[j, index[s, j]]
+    flat = np.arange(sectors)[None, :] * sectors + _diagonal_index(sectors)
+    flat.setflags(write=False)
+    return flat
 
 
 def scan_context_distances(sc_query: np.ndarray, sc_candidate: np.ndarray) -> np.ndarray:
@@ -67,12 +80,10 @@ def scan_context_distances(sc_query: np.ndarray, sc_candidate: np.ndarray) -> np
     unit_c = np.divide(candidate, norm_c, out=np.zeros_like(candidate), where=norm_c > 0)
     # gram[j, k] = cosine between query column j and candidate column k; each shift is one wrapped diagonal.
     gram = unit_q.T @ unit_c
-    valid = np.outer(norm_q > 0, norm_c > 0)
-    rows = np.arange(sectors)[None, :]
-    cols = _diagonal_index(sectors)
-    similarity = gram[rows, cols].sum(axis=1)
+    # (flat gathers of the same elements in the same layout as gram[rows, cols]: the same sums, bit for bit)
+    similarity = gram.ravel().take(_diagonal_flat_index(sectors)).sum(axis=1)
     # Kim & Kim average over the columns occupied in both scans (empty columns say nothing about the shape).
-    pairs = valid[rows, cols].sum(axis=1)
+    pairs = ((norm_q > 0)[None, :] & (norm_c > 0).take(_diagonal_index(sectors))).sum(axis=1)
     return np.where(pairs > 0, 1.0 - similarity / np.maximum(pairs, 1), 1.0)
 
 
