@@ -15,6 +15,8 @@ from bench.common import RESULTS, ROOT, run_cli, save  # noqa: E402
 
 VARIANTS = ("sptm", "sptm+a", "sptm+f", "tfvpr", "supervised", "baseline")
 BASELINES = {"lidar": "scancontext", "carmen": "scancontext", "panorama": "vlad"}  # "baseline" per dataset
+# beside the default 3 epochs: how far longer training moves sptm and tfvpr on the short LiDAR sequence
+LONGER = {"lidar": [("sptm", 10), ("tfvpr", 10)]}
 CARMEN = ROOT.parent / "shared" / "data" / "carmen" / "fhw-corrected.log.gz"
 
 
@@ -34,6 +36,10 @@ def dataset(spec: str) -> Path | None:
 
 def resolve(variant: str, spec: str) -> str:
     return BASELINES[spec.partition(":")[0]] if variant == "baseline" else variant
+
+
+def label(variant: str, epochs: int | None) -> str:
+    return variant if epochs is None else f"{variant} ({epochs} epochs)"
 
 
 def row(run_dir: Path, variant: str, seconds: float) -> dict:
@@ -59,19 +65,25 @@ def main() -> None:
             print(f"skipping {spec}: data not present")
             continue
         rows = []
-        order = [resolve(v, spec) for v in VARIANTS]
-        for variant in map(lambda v: resolve(v, spec), args.variants):
-            run_dir = ROOT / "runs" / "bench" / f"quality-{spec.replace(':', '-')}-{variant}"
+        kind = spec.partition(":")[0]
+        runs = [(resolve(v, spec), args.epochs) for v in args.variants]
+        runs += [(v, e) for v, e in LONGER.get(kind, []) if v in args.variants and not args.epochs]
+        order = [resolve(v, spec) for v in VARIANTS] + [label(v, e) for v, e in LONGER.get(kind, [])]
+        for variant, epochs in runs:
+            longer = (variant, epochs) in LONGER.get(kind, [])
+            name = label(variant, epochs if longer else None)
+            slug = f"{variant}-e{epochs}" if longer else variant
+            run_dir = ROOT / "runs" / "bench" / f"quality-{spec.replace(':', '-')}-{slug}"
             if run_dir.exists():
                 shutil.rmtree(run_dir)
             run_dir.parent.mkdir(parents=True, exist_ok=True)
-            extra = ["--epochs", args.epochs] if args.epochs else []
+            extra = ["--epochs", epochs] if epochs else []
             timing = run_cli("run", data, "--out", run_dir, "--variant", variant, "--quiet", *extra,
                              log=run_dir.with_suffix(".log"))
-            rows.append(row(run_dir, variant, timing["seconds"]))
+            rows.append(row(run_dir, name, timing["seconds"]))
             print(spec, rows[-1], flush=True)
             done = {r["variant"]: r for r in tables.get(spec, [])}
-            done[variant] = rows[-1]
+            done[name] = rows[-1]
             tables[spec] = [done[v] for v in order if v in done]
             save("quality", {"tables": tables})  # after each run: a cut-short sweep keeps what it measured
     print(RESULTS / "quality.json")

@@ -77,6 +77,13 @@ def main() -> None:
             ["image", "keypoints", "pairs/s 1 process", "pairs/s 2 processes", "keypoint ms / frame"],
             [["x".join(map(str, d["image"])), d["features_requested"], d["one_core"]["pairs_per_s_wall"],
               d["two_processes"]["pairs_per_s_wall"], d["keypoint_ms_per_frame"]]]))
+    if (p := load("profile")):
+        parts.append(f"### Profile of a full run (N = {p['frames']}, cProfile, {p['workers']} worker: serial cost, "
+                     "`python bench/profile_run.py`)\n" + machine_line(p) + "\n\n" + table(
+                         ["stage", "seconds"], [[k, v] for k, v in sorted(p["stages"].items(), key=lambda kv: -kv[1])])
+                     + "\n\n" + table(["function (self time)", "calls", "seconds", "share"],
+                                       [[r["function"].replace("|", "/")[:70], r["calls"], r["self_s"], r["share"]]
+                                        for r in p["top_self"][:8]]))
     text = "\n\n".join(parts) + "\n"
     (RESULTS / "tables.md").write_text(text)
     readme = RESULTS.parents[1] / "README.md"
