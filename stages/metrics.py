@@ -157,27 +157,6 @@ def retrieve(descriptors, k: int, exclude_window: int, runs=None) -> tuple[np.nd
     out_idx[:, :take_idx.shape[1]] = take_idx
     out_dist[:, :take_idx.shape[1]] = take_dist
     return out_idx, out_dist
-    if not np.all(np.isfinite(x)):
-        raise ValueError("descriptors contain NaN or inf")
-    # at most 2w + 1 results (self and the window) get dropped, so this many always suffice
-    fetch = min(n, k + 2 * window + 1)
-    index = faiss.IndexFlatL2(dim)
-    index.add(x)
-    sq_dist, idx = index.search(x, fetch)
-    idx = idx.astype(np.int64)
-    rows = np.arange(n, dtype=np.int64)[:, None]
-    valid = idx >= 0
-    safe = np.where(valid, idx, 0)
-    valid &= ~_temporally_excluded(np.broadcast_to(rows, idx.shape), safe, runs, window)
-    # move admissible results to the front, keeping their rank order (stable sort)
-    order = np.argsort(~valid, axis=1, kind="stable")[:, :k]
-    take_idx = np.take_along_axis(idx, order, axis=1)
-    take_ok = np.take_along_axis(valid, order, axis=1)
-    take_dist = np.sqrt(np.maximum(np.take_along_axis(sq_dist, order, axis=1), 0.0))
-    width = take_idx.shape[1]
-    out_idx[:, :width] = np.where(take_ok, take_idx, -1)
-    out_dist[:, :width] = np.where(take_ok, take_dist, np.inf)
-    return out_idx, out_dist
 
 
 # --------------------------------------------------------------------------- recall
