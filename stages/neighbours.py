@@ -80,7 +80,8 @@ def knn(descriptors, k: int, exact_max_frames: int = 50_000, chunk: int = 4096,
         idx = np.take_along_axis(idx, order, axis=1)
         dist = np.take_along_axis(dist, order, axis=1)
         ok = np.take_along_axis(not_self, order, axis=1)
-        idx, dist = space.ranked(rows[:, 0], np.where(ok, idx, -1), np.where(ok, np.sqrt(np.maximum(dist, 0)), np.inf), k)
+        dist = np.where(ok, np.sqrt(np.maximum(dist, 0)), np.inf)
+        idx, dist = space.ranked(rows[:, 0], np.where(ok, idx, -1), dist, k)
         width = idx.shape[1]
         indices[start:stop, :width] = idx
         distances[start:stop, :width] = dist
