@@ -4,6 +4,7 @@ verify stage through local processes vs a 2-worker dask LocalCluster."""
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 import time
@@ -12,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from bench.common import ROOT, run_cli, save, stage_seconds, stage_summaries  # noqa: E402
+from bench.common import RESULTS, ROOT, machine, run_cli, save, stage_seconds, stage_summaries  # noqa: E402
 
 
 def simulated(n: int, modality: str = "lidar", seed: int = 0) -> Path:
@@ -53,11 +54,32 @@ def verify_local_vs_dask(run_dir: Path) -> dict:
     return out
 
 
+def rerun_only(sizes: list[int]) -> None:
+    """Re-time the rerun of each finished scaling run (after a change to what a rerun does); the first-run
+    figures stay those of the full sweep, the machine of this measurement is kept beside them."""
+    path = RESULTS / "scaling.json"
+    data = json.loads(path.read_text())
+    for row in data["runs"]:
+        if row["frames"] not in sizes:
+            continue
+        rerun = run_cli("run", simulated(row["frames"]), "--out", ROOT / "runs" / "bench" / f"scaling-{row['frames']}",
+                        "--quiet")
+        row.update(rerun_seconds=rerun["seconds"], rerun_share=round(rerun["seconds"] / row["seconds"], 4))
+        print(row["frames"], rerun["seconds"], row["rerun_share"], flush=True)
+    data["rerun_machine"] = machine()
+    path.write_text(json.dumps(data, indent=2))
+    print(path)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--sizes", type=int, nargs="+", default=[500, 1000, 2000, 4000])
     parser.add_argument("--dask-at", type=int, default=2000, help="N at which local vs dask verify is measured")
+    parser.add_argument("--rerun-only", action="store_true",
+                        help="only time the rerun of the finished runs again and update scaling.json")
     args = parser.parse_args()
+    if args.rerun_only:
+        return rerun_only(args.sizes)
     rows = []
     for n in args.sizes:
         data = simulated(n)

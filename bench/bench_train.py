@@ -158,7 +158,9 @@ def main() -> None:
               f"loss first/last={result['epochs'][0]['loss_first_batch']}/{result['epochs'][-1]['loss_last_batch']} "
               f"load={result['load_avg_1min_before_after']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"results": results}, indent=2))
+    from bench.common import machine
+
+    args.out.write_text(json.dumps({"machine": machine(), "results": results}, indent=2))
     print(f"wrote {args.out}")
 
 

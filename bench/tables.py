@@ -50,6 +50,9 @@ def main() -> None:
               ("ingest", "calibrate", "train", "expand", "verify", "export", "evaluate")],
               "/".join(map(str, r["pairs_verified_per_epoch"])), r["brute_force_pairs"], r["rerun_share"]]
              for r in s["runs"]]) + f"\n\nFitted exponents (time ~ N^a): {s.get('exponents')}")
+        if "rerun_machine" in s:
+            parts.append("Rerun times re-measured with `bench/bench_scaling.py --rerun-only` (after reruns stopped "
+                         "loading torch and open3d): " + machine_line({"machine": s["rerun_machine"]}).strip("_") + ".")
         for r in s["runs"]:
             if "verify_local_vs_dask" in r:
                 v = r["verify_local_vs_dask"]

@@ -118,30 +118,44 @@ def run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[s
         raise
 
 
+class _Runtime:
+    """torch (and open3d for LiDAR) are loaded when the first stage really runs, not before: a rerun that
+    reuses every entry skips the ~2.5 s these imports take (most of its time)."""
+
+    def __init__(self, conf: PipelineConfig, modality: str):
+        self.conf, self.modality, self.device = conf, modality, None
+
+    def resolve(self) -> str:
+        if self.device is None:
+            import torch
+
+            if self.modality == "lidar":  # after torch, as before any stage imports it
+                import_deferring_ctrl_c("open3d")
+            torch.set_num_threads(self.conf.run.torch_threads)
+            self.device = resolve_device(self.conf.run.device)
+        return self.device
+
+
 def _run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[str] | None,
              quiet: bool, argv: list[str] | None) -> dict[str, Path]:
-    import torch
-
     spec, nodes = open_plan(dataset_dir, conf)
-    if spec.modality == "lidar":
-        import_deferring_ctrl_c("open3d")
+    runtime = _Runtime(conf, spec.modality)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise PipelineError(f"cannot create the run directory: {exc.strerror or exc}", where=run_dir) from None
     with RunLock(run_dir):
-        torch.set_num_threads(conf.run.torch_threads)
-        device = resolve_device(conf.run.device)
         try:  # a full disk or a read-only folder is the user's to fix: one line, not a traceback
             handler = attach_log_file(run_dir)
         except OSError as exc:
             raise PipelineError(f"cannot write the run log: {exc.strerror or exc}", where=run_dir / "log.txt") from None
+        # "device" is the requested one until a stage runs and resolves it (a rerun that reuses all has none)
+        record = {"dataset": str(spec.root), "modality": spec.modality, "layout": spec.layout,
+                  "frames": len(spec.frames), "command": argv or sys.argv, "seed": conf.run.seed,
+                  "variant": conf.run.variant, "config": conf.model_dump(mode="json"), "versions": versions(),
+                  "device": conf.run.device, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         try:
-            write_json_atomic(run_dir / "run.json", {
-                "dataset": str(spec.root), "modality": spec.modality, "layout": spec.layout,
-                "frames": len(spec.frames), "command": argv or sys.argv, "seed": conf.run.seed,
-                "variant": conf.run.variant, "config": conf.model_dump(mode="json"), "versions": versions(),
-                "device": device, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+            write_json_atomic(run_dir / "run.json", record)
             (run_dir / "config.toml").write_text(render_toml(conf))
         except OSError as exc:
             logging.getLogger("tfvpr").removeHandler(handler)
@@ -154,6 +168,10 @@ def _run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[
         progress = make_progress(quiet)
 
         def make_env(node: Node) -> StageEnv:
+            device = runtime.resolve()
+            if record["device"] != device:
+                write_json_atomic(run_dir / "run.json", {**record, "device": device})
+                record["device"] = device
             return StageEnv(dataset=spec, seed=conf.run.seed, variant=conf.run.variant, device=device,
                             progress=progress, executor_factory=executors, epoch=node.epoch)
 

@@ -316,6 +316,7 @@ class Runner:
         return done
 
     def _execute(self, node: Node, entry: Path, done: dict[str, Path]) -> None:
+        env = self.make_env(node)  # may refuse (e.g. no GPU for run.device = cuda) before anything is written
         partial = entry.with_name(entry.name + ".partial")
         if partial.exists() and not node.resumable:
             shutil.rmtree(partial)
@@ -323,7 +324,7 @@ class Runner:
         inputs = {role: done[dep] for role, dep in node.deps.items()}
         start = time.perf_counter()
         try:
-            summary = node.main(node.conf, inputs, partial, self.make_env(node)) or {}
+            summary = node.main(node.conf, inputs, partial, env) or {}
             seconds = time.perf_counter() - start
             _finalise(partial, entry, node, self.keys[node.id], summary, seconds)
         except OSError as exc:  # disk full, permissions ...: the entry stays incomplete, the cache consistent
