@@ -15,8 +15,11 @@ from bench.common import RESULTS, ROOT, run_cli, save  # noqa: E402
 
 VARIANTS = ("sptm", "sptm+a", "sptm+f", "tfvpr", "supervised", "baseline")
 BASELINES = {"lidar": "scancontext", "carmen": "scancontext", "panorama": "vlad"}  # "baseline" per dataset
-# beside the default 3 epochs: how far longer training moves sptm and tfvpr on the short LiDAR sequence
-LONGER = {"lidar": [("sptm", 10), ("tfvpr", 10)]}
+# beside the defaults, on the short LiDAR sequence: longer training, and the yaw-invariant pooling of
+# PointNetVLAD (net.yaw_orbit = 4); (variant, label, extra CLI arguments)
+EXTRA = {"lidar": [("sptm", "10 epochs", ["--epochs", "10"]), ("tfvpr", "10 epochs", ["--epochs", "10"]),
+                   ("sptm", "yaw_orbit 4", ["--set", "net.yaw_orbit=4"]),
+                   ("tfvpr", "yaw_orbit 4", ["--set", "net.yaw_orbit=4"])]}
 CARMEN = ROOT.parent / "shared" / "data" / "carmen" / "fhw-corrected.log.gz"
 
 
@@ -36,10 +39,6 @@ def dataset(spec: str) -> Path | None:
 
 def resolve(variant: str, spec: str) -> str:
     return BASELINES[spec.partition(":")[0]] if variant == "baseline" else variant
-
-
-def label(variant: str, epochs: int | None) -> str:
-    return variant if epochs is None else f"{variant} ({epochs} epochs)"
 
 
 def row(run_dir: Path, variant: str, seconds: float) -> dict:
@@ -66,18 +65,17 @@ def main() -> None:
             continue
         rows = []
         kind = spec.partition(":")[0]
-        runs = [(resolve(v, spec), args.epochs) for v in args.variants]
-        runs += [(v, e) for v, e in LONGER.get(kind, []) if v in args.variants and not args.epochs]
-        order = [resolve(v, spec) for v in VARIANTS] + [label(v, e) for v, e in LONGER.get(kind, [])]
-        for variant, epochs in runs:
-            longer = (variant, epochs) in LONGER.get(kind, [])
-            name = label(variant, epochs if longer else None)
-            slug = f"{variant}-e{epochs}" if longer else variant
+        epochs = ["--epochs", args.epochs] if args.epochs else []
+        runs = [(resolve(v, spec), resolve(v, spec), epochs) for v in args.variants]
+        runs += [(v, f"{v} ({what})", extra) for v, what, extra in EXTRA.get(kind, [])
+                 if v in args.variants and not args.epochs]
+        order = [resolve(v, spec) for v in VARIANTS] + [f"{v} ({what})" for v, what, _ in EXTRA.get(kind, [])]
+        for variant, name, extra in runs:
+            slug = name.replace(" (", "-").replace(")", "").replace(" ", "-")
             run_dir = ROOT / "runs" / "bench" / f"quality-{spec.replace(':', '-')}-{slug}"
             if run_dir.exists():
                 shutil.rmtree(run_dir)
             run_dir.parent.mkdir(parents=True, exist_ok=True)
-            extra = ["--epochs", epochs] if epochs else []
             timing = run_cli("run", data, "--out", run_dir, "--variant", variant, "--quiet", *extra,
                              log=run_dir.with_suffix(".log"))
             rows.append(row(run_dir, name, timing["seconds"]))

@@ -68,6 +68,8 @@ class NetConfig(Section):
     clusters: int = Field(16, ge=2, description="NetVLAD clusters")
     point_widths: list[int] = Field([32, 64, 128], min_length=1, description="PointNet per-point MLP widths")
     image_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="panorama CNN channel widths")
+    yaw_orbit: int = Field(1, ge=1, le=16, description="LiDAR: K > 1 pools the cloud turned by 360/K degree steps "
+                           "as one point set (yaw invariance built in; K = 4 trains about 7x slower); 1 = plain PointNetVLAD")
 
 
 class TrainConfig(Section):

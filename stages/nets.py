@@ -1,6 +1,10 @@
 """Descriptor networks of TF-VPR: PointNetVLAD for point clouds / 2D laser, a circular CNN + NetVLAD for
 panoramas; their JSON spec, save/load, and the two augmentations (yaw rotation, azimuth roll).
 
+PointNetVLAD alone is not yaw-invariant, and random-yaw augmentation does not make it so (a frame turned by
+180 degrees found itself first in 3 to 10 % of cases): with `yaw_orbit` K > 1 the cloud and its copies turned
+by 360/K degree steps are pooled as one point set, which makes the descriptor exactly invariant to those turns.
+
 BatchNorm throughout (as PointNetVLAD): per-sample normalisation (GroupNorm) was measured to learn slower,
 since it removes a frame's global feature statistics (e.g. the scale of a room). BatchNorm statistics are
 over batch and positions, so they keep point-order invariance and roll equivariance. In eval mode (used
@@ -84,8 +88,9 @@ class PointNetVLAD(nn.Module):
     modality = "lidar"
 
     def __init__(self, widths: tuple[int, ...] = (32, 64, 128), clusters: int = 16, out_dim: int = 256,
-                 input_shape: tuple[int, ...] | None = None):
+                 input_shape: tuple[int, ...] | None = None, yaw_orbit: int = 1):
         super().__init__()
+        self.yaw_orbit = int(yaw_orbit)
         self.widths = tuple(int(w) for w in widths)
         self.clusters = int(clusters)
         self.out_dim = int(out_dim)
@@ -103,6 +108,15 @@ class PointNetVLAD(nn.Module):
         return self.point_mlp(points.transpose(1, 2))
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
+        if self.yaw_orbit > 1:
+            # the cloud and its copies turned by 360/K degree steps pooled as one point set: NetVLAD sums over
+            # points, so the descriptor is exactly invariant to those turns (and learns the ones between)
+            batch, count, _ = points.shape
+            turns = torch.arange(self.yaw_orbit, device=points.device, dtype=points.dtype) * (2 * np.pi / self.yaw_orbit)
+            turned = rotate_yaw(points.repeat_interleave(self.yaw_orbit, dim=0), turns.repeat(batch))
+            local = self.features(turned)  # (B * K, C, P)
+            local = local.reshape(batch, self.yaw_orbit, -1, count).transpose(1, 2).reshape(batch, -1, self.yaw_orbit * count)
+            return self.head(local)
         return self.head(self.features(points))
 
 
@@ -158,26 +172,32 @@ _NETWORKS = {"lidar": PointNetVLAD, "panorama": PanoramaNetVLAD}
 
 
 def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim: int,
-                  input_shape: tuple[int, ...] | None = None) -> nn.Module:
+                  input_shape: tuple[int, ...] | None = None, yaw_orbit: int = 1) -> nn.Module:
     """A fresh network; its initial weights come from torch's global seed (torch.manual_seed before)."""
     if modality not in _NETWORKS:
         raise PipelineError(f"unknown modality {modality!r}; expected one of {MODALITIES}", where="modality")
     if not widths or any(int(w) < 1 for w in widths) or int(clusters) < 1 or int(out_dim) < 1:
         raise PipelineError(f"invalid network sizes widths={tuple(widths)} clusters={clusters} out_dim={out_dim}",
                             where="net")
+    if modality == "lidar":
+        return PointNetVLAD(tuple(widths), clusters, out_dim, input_shape, yaw_orbit=yaw_orbit)
     return _NETWORKS[modality](tuple(widths), clusters, out_dim, input_shape)
 
 
 def network_spec(model: nn.Module) -> dict[str, Any]:
     """JSON-able description from which `network_from_spec` rebuilds the same architecture."""
-    return {"spec_version": SPEC_VERSION, "modality": model.modality, "widths": list(model.widths),
+    spec = {"spec_version": SPEC_VERSION, "modality": model.modality, "widths": list(model.widths),
             "clusters": model.clusters, "out_dim": model.out_dim, "input_shape": list(model.input_shape)}
+    if getattr(model, "yaw_orbit", 1) > 1:
+        spec["yaw_orbit"] = model.yaw_orbit
+    return spec
 
 
 def network_from_spec(spec: dict[str, Any]) -> nn.Module:
     try:
         return build_network(spec["modality"], tuple(int(w) for w in spec["widths"]), int(spec["clusters"]),
-                             int(spec["out_dim"]), tuple(int(s) for s in spec.get("input_shape") or ()) or None)
+                             int(spec["out_dim"]), tuple(int(s) for s in spec.get("input_shape") or ()) or None,
+                             yaw_orbit=int(spec.get("yaw_orbit", 1)))
     except (KeyError, TypeError, ValueError) as exc:
         raise PipelineError(f"invalid network spec ({type(exc).__name__}: {exc})", where=SPEC_FILE) from exc
 

@@ -24,7 +24,8 @@ def build_model(modality: str, net: dict, input_shape: tuple[int, ...]):
     from stages.nets import build_network
 
     widths = net["point_widths"] if modality == "lidar" else net["image_widths"]
-    return build_network(modality, tuple(widths), net["clusters"], net["out_dim"], input_shape=input_shape)
+    return build_network(modality, tuple(widths), net["clusters"], net["out_dim"], input_shape=input_shape,
+                         yaw_orbit=net["yaw_orbit"])
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:

@@ -86,6 +86,26 @@ def test_pointnetvlad_ignores_point_order():
         torch.testing.assert_close(model(clouds[:, order]), model(clouds), atol=1e-5, rtol=1e-5)
 
 
+def test_yaw_orbit_makes_the_descriptor_invariant_to_its_turns(tmp_path):
+    torch.manual_seed(0)
+    model = build_network("lidar", (8, 16), clusters=4, out_dim=16, input_shape=(64, 3), yaw_orbit=4)
+    with torch.no_grad():
+        model.train()(torch.randn(6, 64, 3))  # running statistics away from their initial values
+    model.eval()
+    clouds = torch.randn(3, 64, 3)
+    with torch.no_grad():
+        plain = model(clouds)
+        for k in (1, 2, 3):  # exact for multiples of 90 degrees
+            turned = model(rotate_yaw(clouds, torch.full((3,), k * math.pi / 2)))
+            torch.testing.assert_close(turned, plain, atol=1e-5, rtol=1e-5)
+        assert (model(rotate_yaw(clouds, torch.full((3,), 0.3))) - plain).abs().max() > 1e-3  # not in between
+    assert network_spec(model)["yaw_orbit"] == 4 and "yaw_orbit" not in network_spec(small_lidar())
+    save_model(tmp_path / "m", model)
+    loaded, _ = load_model(tmp_path / "m")
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.eval()(clouds), plain, atol=0, rtol=0)
+
+
 def test_build_network_is_deterministic_from_torch_seed():
     first, again, other = small_lidar(7).state_dict(), small_lidar(7).state_dict(), small_lidar(8).state_dict()
     assert all(torch.equal(first[k], again[k]) for k in first)
