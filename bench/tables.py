@@ -28,6 +28,8 @@ def table(headers: list[str], rows: list[list]) -> str:
 
 def machine_line(data: dict) -> str:
     m = data.get("machine", {})
+    if not m:
+        return "_machine not recorded by this run (same `make bench` run as the tables around it)_"
     cores = m.get("cores", m.get("cpus"))
     load = m.get("load_avg_1min", m.get("load_average_1min"))
     return f"_{cores} cores, {m.get('cpu', 'cpu n/a')}, {m.get('date', 'date n/a')}, load {load} at start_"
