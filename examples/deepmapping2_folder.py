@@ -22,18 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository, for stages.*
-
-
-def read_kitti_poses(path: Path) -> np.ndarray:
-    try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except (OSError, ValueError) as exc:
-        raise SystemExit(f"error: {path}: cannot read KITTI poses ({exc})")
-    if rows.shape[1] != 12:
-        raise SystemExit(f"error: {path}: expected 12 numbers a line, got {rows.shape[1]}")
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :] = rows.reshape(-1, 3, 4)
-    return poses
+from pipeline.errors import PipelineError  # noqa: E402  (after the path setup)
 
 
 def to_deepmapping2_vectors(transforms: np.ndarray) -> np.ndarray:
@@ -66,7 +55,7 @@ def main() -> int:
     import pyarrow.parquet as pq
 
     from stages.formats import xyzrpy_to_se3
-    from stages.readers import load_frame, open_dataset
+    from stages.readers import load_frame, open_dataset, read_pose_file
 
     export = args.run / "export"
     for name in ("frames.parquet", "deepmapping2/group_matrix.npy", "deepmapping2/pairwise_pose.npy"):
@@ -99,7 +88,7 @@ def main() -> int:
     np.save(prior_dir / "pairwise_pose.npy", pairwise)
 
     if args.init_poses is not None:
-        init = read_kitti_poses(args.init_poses)
+        init = read_pose_file(args.init_poses)
         if len(init) != n:
             raise SystemExit(f"error: {args.init_poses} has {len(init)} poses for {n} frames")
         init_pose = to_deepmapping2_vectors(init)
@@ -117,4 +106,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except PipelineError as exc:  # bad input (a poses file, a dataset): one line, as the CLI gives it
+        sys.exit(f"error: {exc}")

@@ -18,18 +18,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository, for stages.metrics
-
-
-def read_kitti_poses(path: Path) -> np.ndarray:
-    try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except (OSError, ValueError) as exc:
-        raise SystemExit(f"error: {path}: cannot read KITTI poses ({exc})")
-    if rows.shape[1] != 12:
-        raise SystemExit(f"error: {path}: expected 12 numbers a line, got {rows.shape[1]}")
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3, :] = rows.reshape(-1, 3, 4)
-    return poses
+from pipeline.errors import PipelineError  # noqa: E402  (after the path setup)
 
 
 def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
@@ -90,11 +79,12 @@ def main() -> int:
     args = parser.parse_args()
 
     from stages.metrics import absolute_trajectory_error
+    from stages.readers import read_pose_file
 
     g2o_path = args.run / "export" / "loop_closures.g2o"
     if not g2o_path.is_file():
         raise SystemExit(f"error: {g2o_path} not found (run `tfvpr-pipeline run` first)")
-    odometry = read_kitti_poses(args.odometry)
+    odometry = read_pose_file(args.odometry)
     corrected, used = optimise(odometry, g2o_path, args.odometry_sigma_m, args.odometry_sigma_rad,
                                args.robust, args.robust_k)
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -103,7 +93,7 @@ def main() -> int:
 
     reference = None
     if args.reference is not None:
-        reference = read_kitti_poses(args.reference)
+        reference = read_pose_file(args.reference)
     elif (args.run / "export" / "trajectory.npy").is_file():
         reference = np.load(args.run / "export" / "trajectory.npy")
     summary = {"poses": len(odometry), "loop_closures": used}
@@ -119,4 +109,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except PipelineError as exc:  # bad input (a poses file, a dataset): one line, as the CLI gives it
+        sys.exit(f"error: {exc}")

@@ -381,11 +381,18 @@ def _rigid_4x4(vals12: np.ndarray, path: Path, lineno: int) -> np.ndarray:
     return t
 
 
+def read_pose_file(path: Path) -> np.ndarray:
+    """(N, 4, 4) float64 poses of a KITTI-format file: 12 numbers a line (3x4 row-major [R|t]); blank and
+    `#` lines skipped. Raises DatasetError naming the file and line."""
+    poses = [_rigid_4x4(_floats(s, 12, path, n), path, n) for n, s in _data_lines(Path(path))]
+    return np.stack(poses).astype(np.float64) if poses else np.zeros((0, 4, 4))
+
+
 def _read_pose_lines(path: Path, expected: int) -> np.ndarray:
-    poses = [_rigid_4x4(_floats(s, 12, path, n), path, n) for n, s in _data_lines(path)]
+    poses = read_pose_file(path)
     if len(poses) != expected:
         raise DatasetError(f"{len(poses)} poses for {expected} frames", where=path)
-    return np.stack(poses).astype(np.float64)
+    return poses
 
 
 def _read_timestamps(path: Path, expected: int) -> np.ndarray:
