@@ -144,9 +144,11 @@ def compress_nodes(node_ids: list[str]) -> str:
 
 def planning_variant(section: str, key: str) -> str | None:
     """The baseline keys only matter to their own variant: plan those with it."""
+    from schemas.config import BASELINE_KEY_PREFIX
+
     if section != "baseline":
         return None
-    return "scancontext" if key.startswith("sc_") else "vlad"
+    return next(variant for variant, prefix in BASELINE_KEY_PREFIX.items() if key.startswith(prefix))
 
 
 def reruns_for(section: str, key: str, field, default, baseline: dict[str, str]) -> str:

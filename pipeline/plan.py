@@ -16,7 +16,7 @@ from typing import Any
 from pipeline.config import config_slice
 from pipeline.errors import ConfigError, DatasetError
 from pipeline.runner import Node
-from schemas.config import TRAINING_FREE, PipelineConfig
+from schemas.config import BASELINE_KEY_PREFIX, TRAINING_FREE, PipelineConfig
 from stages import calibrate, describe, evaluate, expand, export, ingest, merge, temporal, train, verify
 
 
@@ -50,7 +50,7 @@ def check_config(conf: PipelineConfig, n_frames: int, has_poses: bool, dataset_r
 
 def _baseline_slice(conf: PipelineConfig) -> dict:
     """Only the chosen baseline's own keys (and the seed for vlad's sampling) enter its cache key."""
-    prefix = "sc_" if conf.run.variant == "scancontext" else "vlad_"
+    prefix = BASELINE_KEY_PREFIX[conf.run.variant]
     own = {k: v for k, v in conf.baseline.model_dump().items() if k.startswith(prefix)}
     extra = {"variant": conf.run.variant, "baseline": own}
     if conf.run.variant == "vlad":

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 VARIANTS = ("tfvpr", "sptm", "sptm+a", "sptm+f", "supervised", "scancontext", "vlad")
 # training-free baselines: a fixed descriptor replaces the trained network (one describe pass, no epochs)
 TRAINING_FREE = {"scancontext": "lidar", "vlad": "panorama"}
+BASELINE_KEY_PREFIX = {"scancontext": "sc_", "vlad": "vlad_"}  # which [baseline] keys belong to which variant
 
 
 class Section(BaseModel):
