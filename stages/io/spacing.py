@@ -1,0 +1,55 @@
+"""Thin a time-ordered frame sequence by distance travelled and by time, before anything else reads it.
+
+Real logs are recorded at 10-20 Hz and stop at junctions and doors: without thinning, a temporal window
+of n frames spans n frames of standing still. A frame is kept when it is at least `min_spacing` metres
+(by odometry) and at least `min_interval` seconds from the last kept frame of its run; the first frame
+of each run is always kept. A criterion whose data the dataset lacks (no odometry, no timestamps) does
+not apply.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def thin_indices(runs: np.ndarray, timestamps: np.ndarray | None, positions: np.ndarray | None,
+                 min_spacing: float, min_interval: float) -> np.ndarray:
+    """Indices (int64, increasing) of the frames to keep. `positions` (N, 3) odometry positions,
+    `timestamps` (N,) seconds; either may be None."""
+    runs = np.asarray(runs)
+    n = len(runs)
+    use_space = min_spacing > 0 and positions is not None
+    use_time = min_interval > 0 and timestamps is not None
+    if not (use_space or use_time) or n == 0:
+        return np.arange(n, dtype=np.int64)
+    pos = np.asarray(positions, dtype=np.float64) if use_space else None
+    ts = np.asarray(timestamps, dtype=np.float64) if use_time else None
+    keep = [0]
+    last = 0
+    spacing2 = float(min_spacing) ** 2
+    for i in range(1, n):
+        if runs[i] != runs[last]:
+            keep.append(i)
+            last = i
+            continue
+        if use_time and ts[i] - ts[last] < min_interval:
+            continue
+        if use_space:
+            d = pos[i] - pos[last]
+            if float(d @ d) < spacing2:
+                continue
+        keep.append(i)
+        last = i
+    return np.asarray(keep, dtype=np.int64)
+
+
+def window_spans(positions: np.ndarray, runs: np.ndarray, window: int) -> np.ndarray:
+    """Metres between frame i and frame i + window of the same run (NaN where there is none): how much
+    ground a temporal window covers. Used to measure the spacing defaults."""
+    pos = np.asarray(positions, dtype=np.float64)
+    runs = np.asarray(runs)
+    out = np.full(len(pos), np.nan)
+    if len(pos) > window:
+        same = runs[window:] == runs[:-window]
+        d = np.linalg.norm(pos[window:] - pos[:-window], axis=1)
+        out[:-window] = np.where(same, d, np.nan)
+    return out
