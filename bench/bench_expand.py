@@ -12,7 +12,7 @@ import psutil
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import save  # noqa: E402
-from stages.neighbours import feature_candidates  # noqa: E402
+from stages.retrieval.neighbours import feature_candidates  # noqa: E402
 from stages.temporal import temporal_sets  # noqa: E402
 
 

@@ -30,8 +30,8 @@ import open3d as o3d
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from stages.icp import register_lidar_pair, yaw_seeds_from_scan_context  # noqa: E402
-from stages.scancontext import scan_context  # noqa: E402
+from stages.geometry.icp import register_lidar_pair, yaw_seeds_from_scan_context  # noqa: E402
+from stages.geometry.scancontext import scan_context  # noqa: E402
 
 KITTI = ROOT.parent / "shared" / "data" / "kitti00_scans"
 

@@ -31,7 +31,8 @@ sys.path.insert(0, str(REPO))
 import cv2  # noqa: E402
 from joblib import Parallel, delayed  # noqa: E402
 
-from stages.ransac import panorama_keypoints, verify_panorama_pair  # noqa: E402
+from stages.geometry.orb import panorama_keypoints  # noqa: E402
+from stages.geometry.panorama import verify_panorama_pair  # noqa: E402
 from tests.test_ransac import make_room, render_panorama  # noqa: E402
 
 WIDTH, HEIGHT = 1024, 256

@@ -30,7 +30,7 @@ def verify_local_vs_dask(run_dir: Path) -> dict:
     import pyarrow.parquet as pq
 
     from pipeline.executors import DaskExecutor, LocalExecutor
-    from stages.paircheck import FrameStore, pairs_array, run_sharded
+    from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
     from schemas.config import VerifyConfig
 
     ingest = next(p.parent for p in (run_dir / "cache" / "ingest").glob("*/manifest.json"))

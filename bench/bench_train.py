@@ -84,8 +84,8 @@ def temporal_csr(n_frames: int, window: int, factor: float) -> tuple[np.ndarray,
 
 def run_one(modality: str, args: argparse.Namespace) -> dict:
     import torch
-    from stages.nets import build_network
-    from stages.training import (DEFAULT_MARGIN, DEFAULT_NEGATIVES_PER_QUERY, DEFAULT_POSITIVES_PER_QUERY,
+    from stages.learning.nets import build_network
+    from stages.learning.training import (DEFAULT_MARGIN, DEFAULT_NEGATIVES_PER_QUERY, DEFAULT_POSITIVES_PER_QUERY,
                                  DEFAULT_QUERIES_PER_BATCH, embed, make_optimizer, train_epoch)
 
     torch.set_num_threads(args.threads)

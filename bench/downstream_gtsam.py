@@ -5,7 +5,7 @@ BetweenFactorPose3), each closure wrapped in a robust noise model; a simulated, 
 (the ground-truth relative motions of consecutive frames, each perturbed by Gaussian noise plus a
 constant yaw bias, so the error accumulates like wheel / LiDAR odometry does) supplies the chain.
 The optimised trajectory is compared with the drifting one by absolute trajectory error (Umeyama-
-aligned position RMSE, stages.metrics.absolute_trajectory_error) against the run's ground truth
+aligned position RMSE, stages.evaluation.metrics.absolute_trajectory_error) against the run's ground truth
 (RUN/export/trajectory.npy, present when the dataset has poses). LiDAR runs only: panorama closures
 carry a translation direction, not a metric translation.
 
@@ -33,9 +33,9 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline.errors import PipelineError  # noqa: E402
-from stages.formats import invert_se3, xyzrpy_to_se3  # noqa: E402
-from stages.metrics import absolute_trajectory_error  # noqa: E402
+from schemas.errors import PipelineError  # noqa: E402
+from stages.geometry.se3 import invert_se3, xyzrpy_to_se3  # noqa: E402
+from stages.evaluation.metrics import absolute_trajectory_error  # noqa: E402
 
 
 @dataclass

@@ -322,7 +322,7 @@ def main() -> None:
     workdir.mkdir(parents=True, exist_ok=True)
     dataset = opts.dataset
     if dataset is None:
-        from stages.simulate import simulate_dataset
+        from stages.sim.dataset import simulate_dataset
 
         dataset = workdir / f"sim-lidar-{opts.frames}"
         if not (dataset / "poses.txt").is_file():

@@ -85,7 +85,7 @@ def cell(text: str) -> str:
 def changed_value(section: str, key: str, field, default):
     """A valid value different from the default, as TOML text for --set (None if none is found)."""
     from pipeline.config import resolve_config
-    from pipeline.errors import ConfigError
+    from schemas.errors import ConfigError
 
     annotation = field.annotation
     if typing.get_origin(annotation) is typing.Literal:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository, for stages.*
-from pipeline.errors import PipelineError  # noqa: E402  (after the path setup)
+from schemas.errors import PipelineError  # noqa: E402  (after the path setup)
 
 
 def to_deepmapping2_vectors(transforms: np.ndarray) -> np.ndarray:
@@ -54,8 +54,9 @@ def main() -> int:
 
     import pyarrow.parquet as pq
 
-    from stages.formats import xyzrpy_to_se3
-    from stages.readers import load_frame, open_dataset, read_pose_file
+    from stages.geometry.se3 import xyzrpy_to_se3
+    from stages.io.dataset import load_frame, open_dataset
+    from stages.io.textfiles import read_pose_file
 
     export = args.run / "export"
     for name in ("frames.parquet", "deepmapping2/group_matrix.npy", "deepmapping2/pairwise_pose.npy"):

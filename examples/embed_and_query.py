@@ -56,9 +56,9 @@ def main() -> int:
 
     import pyarrow.parquet as pq
 
-    from pipeline.errors import PipelineError
-    from stages.embedding import embed_dataset
-    from stages.readers import open_dataset
+    from schemas.errors import PipelineError
+    from stages.learning.embedding import embed_dataset
+    from stages.io.dataset import open_dataset
 
     database = np.load(args.run / "export" / "descriptors.npy")
     with tempfile.TemporaryDirectory() as tmp:

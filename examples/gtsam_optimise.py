@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository, for stages.metrics
-from pipeline.errors import PipelineError  # noqa: E402  (after the path setup)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository, for stages.evaluation.metrics
+from schemas.errors import PipelineError  # noqa: E402  (after the path setup)
 
 
 def write_kitti_poses(path: Path, poses: np.ndarray) -> None:
@@ -78,8 +78,8 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write the ATE figures as JSON")
     args = parser.parse_args()
 
-    from stages.metrics import absolute_trajectory_error
-    from stages.readers import read_pose_file
+    from stages.evaluation.metrics import absolute_trajectory_error
+    from stages.io.textfiles import read_pose_file
 
     g2o_path = args.run / "export" / "loop_closures.g2o"
     if not g2o_path.is_file():

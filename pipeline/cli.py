@@ -11,7 +11,7 @@ from typing import List, Optional
 import typer
 
 from pipeline import __version__
-from pipeline.errors import PipelineError
+from schemas.errors import PipelineError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="TF-VPR auto-labelling: a raw LiDAR / panorama sequence in, a place-recognition graph out.")
@@ -104,9 +104,9 @@ def simulate(out: Path = typer.Argument(..., help="folder to create (must be emp
              seed: int = typer.Option(0, "--seed", help="world and trajectory seed"),
              quiet: bool = typer.Option(False, "--quiet", "-q")) -> None:
     """Simulate a dataset (procedural town, trajectory with revisits from other headings, GT poses)."""
-    from pipeline.errors import ConfigError
+    from schemas.errors import ConfigError
     from pipeline.progress import make_progress
-    from stages.simulate import simulate_dataset
+    from stages.sim.dataset import simulate_dataset
 
     if modality not in ("lidar", "panorama"):
         raise ConfigError(f"unknown modality '{modality}' (lidar | panorama)", where="--modality")
@@ -136,7 +136,7 @@ def demo(out: Path = typer.Option(Path("runs/demo"), "--out", help="run director
     from pipeline.config import resolve_config
     from pipeline.job import run_job
     from pipeline.progress import make_progress
-    from stages.simulate import simulate_dataset
+    from stages.sim.dataset import simulate_dataset
 
     _setup_logging(quiet)
     data = out.parent / f"{out.name}-data-{modality}-{frames}"
@@ -153,7 +153,7 @@ def embed(model: Path = typer.Argument(..., help="a RUN/model folder"),
           dataset: Path = typer.Argument(..., help="a dataset to embed with it"),
           out: Path = typer.Option(..., "--out", help="descriptors .npy to write (float32 N x D)")) -> None:
     """Embed a new sequence with a trained model (generalisation, or querying one run against another)."""
-    from stages.embedding import embed_dataset
+    from stages.learning.embedding import embed_dataset
 
     n, dim = embed_dataset(model, dataset, out)
     typer.echo(f"wrote {n} x {dim} descriptors to {out}")
@@ -164,12 +164,12 @@ def embed(model: Path = typer.Argument(..., help="a RUN/model folder"),
 def export_cmd(run_dir: Path = typer.Argument(..., help="a finished run directory"),
                format: str = typer.Option(..., "--format", help="parquet | graphml | g2o | deepmapping2")) -> None:
     """(Re)write one export format of a finished run."""
-    from pipeline.errors import ConfigError
+    from schemas.errors import ConfigError
     from stages.export import FORMATS, rewrite
 
     if format not in FORMATS:
         raise ConfigError(f"unknown format '{format}' ({' | '.join(FORMATS)})", where="--format")
-    for path in rewrite(run_dir, format):
+    for path in rewrite(run_dir, format, __version__):
         typer.echo(f"wrote {path}")
 
 
@@ -179,7 +179,7 @@ def compare(runs: List[Path] = typer.Argument(..., help="run directories to comp
             out: Optional[Path] = typer.Option(None, "--out", help="also write the tables as Markdown here")) -> None:
     """Final metrics of several runs side by side, plus the paper's ablation layout (SPTM, +A, +F, +A+F)."""
     from pipeline.compare import print_tables, read_runs, render_markdown
-    from stages.formats import atomic_write
+    from stages.io.atomic import atomic_write
 
     summaries = read_runs(runs)
     print_tables(summaries)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from pipeline.errors import PipelineError
+from schemas.errors import PipelineError
 
 # The paper's ablation rows, in its order: variant name -> row label.
 ABLATION_ROWS = {"sptm": "SPTM", "sptm+a": "+A", "sptm+f": "+F", "tfvpr": "+A+F (TF-VPR)",

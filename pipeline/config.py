@@ -10,7 +10,7 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
-from pipeline.errors import ConfigError
+from schemas.errors import ConfigError
 from schemas.config import VARIANT_PRESETS, PipelineConfig
 
 

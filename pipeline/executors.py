@@ -7,7 +7,7 @@ from __future__ import annotations
 import logging
 from typing import Any, Callable, Iterable, Iterator
 
-from pipeline.errors import PipelineError
+from schemas.errors import PipelineError
 
 log = logging.getLogger("tfvpr")
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from pipeline import __version__
 from pipeline.config import render_toml
-from pipeline.errors import PipelineError
+from schemas.errors import PipelineError
 from pipeline.executors import make_executor
 from pipeline.plan import StageEnv, build_plan, check_config, dataset_summary
 from pipeline.progress import make_progress
@@ -40,7 +40,7 @@ def resolve_device(choice: str) -> str:
     if choice == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if choice == "cuda" and not torch.cuda.is_available():
-        from pipeline.errors import ConfigError
+        from schemas.errors import ConfigError
 
         raise ConfigError("run.device = cuda but torch sees no GPU", where="run.device")
     return choice
@@ -48,7 +48,7 @@ def resolve_device(choice: str) -> str:
 
 def open_plan(dataset_dir: Path, conf: PipelineConfig):
     """(dataset spec, planned nodes) for a dataset and a resolved config."""
-    from stages.readers import input_manifest, open_dataset
+    from stages.io.dataset import input_manifest, open_dataset
 
     spec = open_dataset(Path(dataset_dir).resolve())  # absolute: dask workers elsewhere read frames by path
     n_frames, has_poses = dataset_summary(spec)
@@ -173,7 +173,8 @@ def _run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[
                 write_json_atomic(run_dir / "run.json", {**record, "device": device})
                 record["device"] = device
             return StageEnv(dataset=spec, seed=conf.run.seed, variant=conf.run.variant, device=device,
-                            progress=progress, executor_factory=executors, epoch=node.epoch)
+                            progress=progress, executor_factory=executors, epoch=node.epoch,
+                            version=__version__)
 
         try:
             done = Runner(run_dir, nodes, make_env).run(force)
@@ -187,7 +188,7 @@ def _run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[
 
 
 def run_status(run_dir: Path) -> list[tuple[str, str, str]]:
-    from pipeline.errors import PipelineError
+    from schemas.errors import PipelineError
 
     info_path = run_dir / "run.json"
     if not info_path.is_file():

@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.codehash import code_digest
 from pipeline.config import config_slice
-from pipeline.errors import ConfigError, DatasetError
+from schemas.errors import ConfigError, DatasetError
 from pipeline.runner import Node
 from schemas.config import BASELINE_KEY_PREFIX, TRAINING_FREE, PipelineConfig
 from stages import calibrate, describe, evaluate, expand, export, ingest, merge, temporal, train, verify
@@ -30,7 +31,7 @@ def _node(module, conf: PipelineConfig, deps: dict[str, str] | None = None, epoc
     sliced.update(extra or {})
     unhashed = tuple(k for k in PARALLELISM_KEYS if k.split(".")[0] in sliced)
     return Node(stage=module.__name__.rsplit(".", 1)[-1], main=module.main, version=module.VERSION,
-                conf=sliced, deps=deps or {}, epoch=epoch, unhashed=unhashed, **kw)
+                conf=sliced, deps=deps or {}, epoch=epoch, unhashed=unhashed, code=code_digest(module.__name__), **kw)
 
 
 def check_config(conf: PipelineConfig, n_frames: int, has_poses: bool, dataset_root: Path, modality: str) -> None:
@@ -101,6 +102,7 @@ class StageEnv:
     progress: Any
     executor_factory: Any
     epoch: int | None = None
+    version: str = ""  # the tool's version, stamped into exports
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("tfvpr"))
     started: float = field(default_factory=time.perf_counter)
 

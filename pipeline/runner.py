@@ -1,7 +1,8 @@
 """The stage graph executor: cache keys, atomic entries, reuse, resume, the run-dir lock.
 
 The runner alone decides what runs. A node is one stage invocation (per-epoch stages have one node per
-epoch); its cache key hashes the stage name and code version, its config slice, its upstream keys and any
+epoch); its cache key hashes the stage name, its hand-kept VERSION, a digest of its code (the stage module
+and every project module it imports, see codehash.py), its config slice, its upstream keys and any
 external input (the dataset manifest). An entry is `RUN/cache/<stage>/<key>/`, complete only once its
 `manifest.json` (file sizes and sha256) is written; it is built in `<key>.partial/` and renamed into place.
 """
@@ -18,7 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from pipeline.errors import EXIT_LOCKED, PipelineError
+from schemas.errors import EXIT_LOCKED, PipelineError
+from stages.io.atomic import fsync_dir
 
 log = logging.getLogger("tfvpr")
 
@@ -30,7 +32,7 @@ class Node:
     """One stage invocation. `main(conf, inputs, out, env) -> dict` writes its artifacts into `out`."""
     stage: str
     main: Callable[..., dict | None]
-    version: int
+    version: int  # bumped by hand for a deliberate invalidation
     conf: dict[str, Any]
     deps: dict[str, str] = field(default_factory=dict)  # role -> upstream node id
     epoch: int | None = None
@@ -38,6 +40,7 @@ class Node:
     resumable: bool = False  # keep `<key>.partial/` across a kill so the stage can resume inside it
     publish: dict[str, str] = field(default_factory=dict)  # entry subfolder ("" = all) -> RUN/<name>/
     unhashed: tuple[str, ...] = ()  # "section.key" of conf that only steer parallelism, not results
+    code: str = ""  # digest of the stage's source and the project modules it imports
 
     def hashed_conf(self) -> dict[str, Any]:
         conf = {k: dict(v) if isinstance(v, dict) else v for k, v in self.conf.items()}
@@ -66,7 +69,8 @@ def compute_keys(nodes: list[Node]) -> dict[str, str]:
         missing = [dep for dep in node.deps.values() if dep not in keys]
         if missing:
             raise RuntimeError(f"{node.id}: upstream {missing} not planned before it")
-        payload = {"stage": node.stage, "version": node.version, "epoch": node.epoch, "conf": node.hashed_conf(),
+        payload = {"stage": node.stage, "version": node.version, "code": node.code, "epoch": node.epoch,
+                   "conf": node.hashed_conf(),
                    "upstream": {role: keys[dep] for role, dep in sorted(node.deps.items())},
                    "external": node.external}
         text = json.dumps(payload, sort_keys=True, default=_json_default)
@@ -80,20 +84,6 @@ def file_sha256(path: Path) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
-
-
-def fsync_dir(path: Path) -> None:
-    """Make a rename inside `path` durable (best effort: not every platform opens a directory)."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
@@ -143,7 +133,7 @@ def _finalise(partial: Path, final: Path, node: Node, key: str, summary: dict, s
         rel = path.relative_to(partial).as_posix()
         files[rel] = {"size": path.stat().st_size, "sha256": file_sha256(path)}
     manifest = {"node": node.id, "stage": node.stage, "epoch": node.epoch, "key": key,
-                "version": node.version, "conf": node.conf, "seconds": round(seconds, 3),
+                "version": node.version, "code": node.code, "conf": node.conf, "seconds": round(seconds, 3),
                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "summary": summary or {}, "files": files}
     write_json_atomic(partial / MANIFEST, manifest)  # last: marks the entry complete
     fsync_dir(partial)

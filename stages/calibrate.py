@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from stages.labels import load_labels
-from stages.paircheck import FrameStore, pairs_array, run_sharded
+from stages.learning.labels import load_labels
+from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
 
 VERSION = 2  # 2: failed temporal checks no longer lower eps_i
 SECTIONS = ("verify",)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import PipelineError
+from schemas.errors import PipelineError
 
 VERSION = 1
 SECTIONS = ()  # the plan passes only the chosen baseline's keys (see plan._baseline_slice)
@@ -21,7 +21,7 @@ SPACE_FILE = "space.json"
 def load_descriptors(entry: Path):
     """What retrieval searches for a train or describe entry: a plain (N, D) array, or a DescriptorSpace
     when the baseline re-ranks (Scan Context)."""
-    from stages.neighbours import DescriptorSpace
+    from stages.retrieval.neighbours import DescriptorSpace
 
     descriptors = np.load(entry / "descriptors.npy")
     space_path = entry / SPACE_FILE
@@ -29,7 +29,7 @@ def load_descriptors(entry: Path):
         return descriptors
     space = json.loads(space_path.read_text())
     if space["variant"] == "scancontext":
-        from stages.baselines import ShiftDistance
+        from stages.retrieval.baselines import ShiftDistance
 
         grids = np.load(entry / "scan_context.npy")
         return DescriptorSpace(descriptors, rerank=ShiftDistance(grids), shortlist=space["shortlist"])
@@ -37,7 +37,7 @@ def load_descriptors(entry: Path):
 
 
 def _scan_context(frames_dir: Path, cfg: dict, out: Path) -> dict:
-    from stages.baselines import scan_context_keys
+    from stages.retrieval.baselines import scan_context_keys
 
     grids = np.load(frames_dir / "scan_context.npy")
     np.save(out / "scan_context.npy", grids)
@@ -46,7 +46,7 @@ def _scan_context(frames_dir: Path, cfg: dict, out: Path) -> dict:
 
 
 def _vlad(frames_dir: Path, cfg: dict, seed: int, out: Path, progress) -> dict:
-    from stages.baselines import learn_pca, learn_vocabulary, orb_bits, project, vlad
+    from stages.retrieval.baselines import learn_pca, learn_vocabulary, orb_bits, project, vlad
 
     offsets = np.load(frames_dir / "kp_offsets.npy")
     features = np.memmap(frames_dir / "kp_desc.u8", dtype=np.uint8, mode="r").reshape(-1, 32)

@@ -16,7 +16,7 @@ KS = (1, 5, 10)
 
 def retrieval_metrics(descriptors, gt: tuple, yaws: np.ndarray, runs: np.ndarray,
                       exclude_window: int) -> dict:
-    from stages.metrics import heading_diversity, recall_at_k, retrieve
+    from stages.evaluation.metrics import heading_diversity, recall_at_k, retrieve
 
     gt_sizes = np.diff(gt[0])
     k = int(min(max(max(KS), gt_sizes.max(initial=0)), 200, len(descriptors) - 1))
@@ -32,9 +32,9 @@ def _scalars(d: dict) -> dict:
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
-    from stages import report
+    from stages.evaluation import report
     from stages.describe import load_descriptors
-    from stages.metrics import edge_precision, ground_truth_neighbours, revisit_coverage
+    from stages.evaluation.metrics import edge_precision, ground_truth_neighbours, revisit_coverage
 
     cfg = conf["evaluate"]
     frames_dir = inputs["frames"]
@@ -110,8 +110,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
 def _query_examples(path: Path, env, retrieved: np.ndarray, gt: tuple, count: int) -> bool:
     """A few revisit queries (frames with ground-truth neighbours) with their top-3 retrievals; False when
     the sequence has no such query (nothing written)."""
-    from stages import report
-    from stages.readers import load_frame
+    from stages.evaluation import report
+    from stages.io.dataset import load_frame
 
     indptr, indices = gt
     queries = np.flatnonzero(np.diff(indptr) > 0)

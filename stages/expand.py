@@ -7,8 +7,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from stages.labels import load_labels
-from stages.neighbours import feature_candidates
+from stages.learning.labels import load_labels
+from stages.retrieval.neighbours import feature_candidates
 
 VERSION = 1
 SECTIONS = ("expand",)

@@ -10,9 +10,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import __version__
-from stages.labels import csr_pairs, load_labels
-from stages.neighbours import feature_candidates, pair_distances
+from stages.learning.labels import csr_pairs, load_labels
+from stages.retrieval.neighbours import feature_candidates, pair_distances
 
 VERSION = 1
 SECTIONS = ("export", "expand", "temporal", "ingest")
@@ -22,7 +21,7 @@ FORMATS = ("parquet", "graphml", "g2o", "deepmapping2")
 def build_edges(n: int, descriptors: np.ndarray, sets: dict, decisions: pa.Table, expand: dict) -> pa.Table:
     """One row per undirected pair: temporal, verified, and retrieved (final-model neighbour under tau_i,
     never verified)."""
-    from stages.formats import edges_schema
+    from stages.io.formats import edges_schema
 
     schema = edges_schema()
     rows, cols = csr_pairs(sets["temporal"])
@@ -61,24 +60,24 @@ def build_edges(n: int, descriptors: np.ndarray, sets: dict, decisions: pa.Table
     return table.sort_by([("src", "ascending"), ("dst", "ascending")])
 
 
-def table_metadata(conf: dict, n: int, modality: str) -> dict[str, str]:
+def table_metadata(conf: dict, n: int, modality: str, version: str) -> dict[str, str]:
     digest = json.dumps(conf, sort_keys=True)
     import hashlib
 
-    return {"tfvpr_pipeline_version": __version__, "config_sha256": hashlib.sha256(digest.encode()).hexdigest(),
+    return {"tfvpr_pipeline_version": version, "config_sha256": hashlib.sha256(digest.encode()).hexdigest(),
             "nodes": str(n), "modality": modality}
 
 
 def write_formats(export_dir: Path, formats: tuple[str, ...], frames: pa.Table, edges: pa.Table,
-                  poses: np.ndarray | None, meta: dict, conf: dict) -> None:
-    from stages.formats import write_deepmapping2, write_g2o, write_graphml, write_table
+                  poses: np.ndarray | None, meta: dict, conf: dict, version: str) -> None:
+    from stages.io.formats import write_deepmapping2, write_g2o, write_graphml, write_table
 
     n = frames.num_rows
     verified = edges.filter(pa.compute.equal(edges.column("kind"), "verified"))
     pairs = np.stack([verified.column("src").to_numpy(), verified.column("dst").to_numpy()], axis=1).reshape(-1, 2)
     transforms = np.array(verified.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     if "parquet" in formats:
-        metadata = table_metadata(conf, n, meta["modality"])
+        metadata = table_metadata(conf, n, meta["modality"], version)
         write_table(export_dir / "edges.parquet", edges, metadata)
         write_table(export_dir / "frames.parquet", frames, metadata)
     if "graphml" in formats:
@@ -109,7 +108,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     poses = np.load(frames_dir / "poses.npy") if (frames_dir / "poses.npy").is_file() else None
     export_dir = out / "export"
     export_dir.mkdir()
-    write_formats(export_dir, FORMATS, frames, edges, poses, meta, conf)
+    write_formats(export_dir, FORMATS, frames, edges, poses, meta, conf, env.version)
     np.save(export_dir / "descriptors.npy", np.asarray(getattr(descriptors, "vectors", descriptors), np.float32))
     if poses is not None:  # the initial trajectory behind the g2o vertices, for `export --format g2o`
         np.save(export_dir / "trajectory.npy", poses)
@@ -123,7 +122,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                 shutil.copyfile(inputs["model"] / name, model_dir / name)
         (model_dir / "baseline.json").write_text(json.dumps(extra, indent=2))
     else:
-        from stages.nets import save_model
+        from stages.learning.nets import save_model
 
         model, _ = _rebuild(inputs["model"])
         save_model(model_dir, model, extra)
@@ -133,8 +132,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
 
 def _rebuild(train_dir: Path):
     """Model weights from a train checkpoint (the optimizer state is not shipped)."""
-    from stages.nets import network_from_spec
-    from stages.training import load_checkpoint, make_optimizer
+    from stages.learning.nets import network_from_spec
+    from stages.learning.training import load_checkpoint, make_optimizer
 
     spec = json.loads((train_dir / "network.json").read_text())
     model = network_from_spec(spec)
@@ -142,10 +141,11 @@ def _rebuild(train_dir: Path):
     return model, spec
 
 
-def rewrite(run_dir: Path, fmt: str) -> list[Path]:
-    """`tfvpr-pipeline export RUN --format F`: rewrite one format in RUN/export from the published files."""
-    from pipeline.errors import PipelineError
-    from stages.formats import edges_schema, frames_schema, read_table
+def rewrite(run_dir: Path, fmt: str, version: str) -> list[Path]:
+    """`tfvpr-pipeline export RUN --format F`: rewrite one format in RUN/export from the published files
+    (`version`, the running tool's, is stamped into rewritten Parquet metadata)."""
+    from schemas.errors import PipelineError
+    from stages.io.formats import edges_schema, frames_schema, read_table
 
     export_dir = run_dir / "export"
     if not (export_dir / "edges.parquet").is_file():
@@ -163,7 +163,7 @@ def rewrite(run_dir: Path, fmt: str) -> list[Path]:
     if staging.exists():
         shutil.rmtree(staging)
     staging.mkdir()
-    write_formats(staging, (fmt,), frames, edges, poses, meta, conf)
+    write_formats(staging, (fmt,), frames, edges, poses, meta, conf, version)
     written = []
     for path in staging.rglob("*"):
         if path.is_file():

@@ -15,15 +15,15 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.errors import DatasetError
+from schemas.errors import DatasetError
 
 VERSION = 1
 SECTIONS = ("ingest",)
 
 
 def _prepare_lidar(raw: np.ndarray, index: int, p: dict) -> dict:
-    from stages.frames import _xyz, network_input_of_finite, verification_cloud_of_finite
-    from stages.scancontext import scan_context
+    from stages.io.frames import _xyz, network_input_of_finite, verification_cloud_of_finite
+    from stages.geometry.scancontext import scan_context
 
     # cloud_network_input and cloud_for_verification, sharing the finite points and their ranges
     pts = _xyz(raw)
@@ -36,8 +36,8 @@ def _prepare_lidar(raw: np.ndarray, index: int, p: dict) -> dict:
 
 
 def _prepare_panorama(raw: np.ndarray, index: int, p: dict) -> dict:
-    from stages.frames import panorama_gray, panorama_network_input
-    from stages.ransac import panorama_keypoints
+    from stages.io.frames import panorama_gray, panorama_network_input
+    from stages.geometry.orb import panorama_keypoints
 
     net = panorama_network_input(raw, p["panorama_height"], p["panorama_width"])
     gray = panorama_gray(raw, p["gray_width"])
@@ -47,7 +47,7 @@ def _prepare_panorama(raw: np.ndarray, index: int, p: dict) -> dict:
 
 def prepare_chunk(task: dict) -> list[dict]:
     """Worker side: load and preprocess a few frames; a bad frame becomes an error record, not a crash."""
-    from stages.readers import load_frame
+    from stages.io.dataset import load_frame
 
     spec, first, params = task["spec"], task["first"], task["params"]
     prepare = _prepare_lidar if spec.modality == "lidar" else _prepare_panorama
@@ -117,7 +117,7 @@ def _yaw(poses: np.ndarray) -> np.ndarray:
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
-    from stages.formats import frames_schema
+    from stages.io.formats import frames_schema
 
     p = conf["ingest"]
     spec = env.dataset

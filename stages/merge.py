@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from stages.labels import DECISIONS_SCHEMA, csr_union, load_labels, save_labels
+from stages.learning.labels import DECISIONS_SCHEMA, csr_union, load_labels, save_labels
 
 VERSION = 1
 SECTIONS: tuple[str, ...] = ()

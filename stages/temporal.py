@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.errors import DatasetError
-from stages.labels import csr_pairs, empty_decisions, pairs_to_csr, radius_csr, save_labels, window_csr
+from schemas.errors import DatasetError
+from stages.learning.labels import csr_pairs, empty_decisions, pairs_to_csr, radius_csr, save_labels, window_csr
 
 VERSION = 1
 SECTIONS = ("temporal",)

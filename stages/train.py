@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.labels import load_labels
+from stages.learning.labels import load_labels
 
 VERSION = 1
 SECTIONS = ("train", "net")
@@ -21,7 +21,7 @@ def epoch_seed(seed: int, epoch: int) -> int:
 
 
 def build_model(modality: str, net: dict, input_shape: tuple[int, ...]):
-    from stages.nets import build_network
+    from stages.learning.nets import build_network
 
     widths = net["point_widths"] if modality == "lidar" else net["image_widths"]
     return build_network(modality, tuple(widths), net["clusters"], net["out_dim"], input_shape=input_shape,
@@ -31,8 +31,8 @@ def build_model(modality: str, net: dict, input_shape: tuple[int, ...]):
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     import torch
 
-    from stages.nets import network_spec
-    from stages.training import embed, load_checkpoint, make_optimizer, save_checkpoint, train_epoch
+    from stages.learning.nets import network_spec
+    from stages.learning.training import embed, load_checkpoint, make_optimizer, save_checkpoint, train_epoch
 
     cfg, net = conf["train"], conf["net"]
     meta = json.loads((inputs["frames"] / "meta.json").read_text())

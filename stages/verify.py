@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from stages.paircheck import FrameStore, pairs_array, run_sharded
+from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
 
 VERSION = 1
 SECTIONS = ("verify",)

@@ -22,7 +22,7 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def sim_lidar(tmp_path_factory) -> Path:
     """120 simulated LiDAR frames with revisits and ground-truth poses."""
-    from stages.simulate import simulate_dataset
+    from stages.sim.dataset import simulate_dataset
 
     out = tmp_path_factory.mktemp("sim") / "lidar"
     simulate_dataset(out, "lidar", 120, seed=3)
@@ -31,7 +31,7 @@ def sim_lidar(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def sim_panorama(tmp_path_factory) -> Path:
-    from stages.simulate import simulate_dataset
+    from stages.sim.dataset import simulate_dataset
 
     out = tmp_path_factory.mktemp("sim") / "panorama"
     simulate_dataset(out, "panorama", 80, seed=4, panorama_height=64, panorama_width=256)

@@ -8,10 +8,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from stages.baselines import ShiftDistance, learn_pca, learn_vocabulary, orb_bits, project, scan_context_keys, vlad
-from stages.metrics import retrieve
-from stages.neighbours import DescriptorSpace, knn, pair_distances
-from stages.scancontext import ring_key, scan_context_distances
+from stages.retrieval.baselines import ShiftDistance, learn_pca, learn_vocabulary, orb_bits, project, scan_context_keys, vlad
+from stages.evaluation.metrics import retrieve
+from stages.retrieval.neighbours import DescriptorSpace, knn, pair_distances
+from stages.geometry.scancontext import ring_key, scan_context_distances
 from tests.test_pipeline import cli
 
 

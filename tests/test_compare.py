@@ -15,7 +15,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline.compare import ABLATION_ROWS, read_runs, render_markdown
-from stages.formats import frames_schema
+from stages.io.formats import frames_schema
 
 ROOT = Path(__file__).resolve().parents[1]
 

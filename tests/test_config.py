@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.config import parse_set, render_toml, resolve_config
-from pipeline.errors import ConfigError
+from schemas.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 

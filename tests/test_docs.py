@@ -85,7 +85,7 @@ def test_stale_reference_is_detected(tmp_path):
 @pytest.mark.parametrize("heading, schema_name", [("edges.parquet", "edges_schema"),
                                                   ("frames.parquet", "frames_schema")])
 def test_every_parquet_column_is_documented_with_its_type(heading, schema_name):
-    import stages.formats as formats
+    import stages.io.formats as formats
 
     schema: pa.Schema = getattr(formats, schema_name)()
     rows = section_tables((DOCS / "formats.md").read_text(encoding="utf-8"), heading)
@@ -99,7 +99,7 @@ def test_every_parquet_column_is_documented_with_its_type(heading, schema_name):
 
 def test_every_graphml_attribute_is_documented_with_its_type(tmp_path):
     """Write a graph with every attribute present and compare its GraphML keys to docs/formats.md."""
-    from stages.formats import edges_schema, frames_schema, write_graphml
+    from stages.io.formats import edges_schema, frames_schema, write_graphml
 
     frames = pa.table({"frame": [0, 1], "source": ["a.bin", "b.bin"], "run": [0, 0], "timestamp": [0.0, 0.1],
                        "gt_x": [0.0, 1.0], "gt_y": [0.0, 0.0], "gt_z": [0.0, 0.0], "gt_yaw": [0.0, 0.1]},

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from bench.downstream_gtsam import OdometryNoise, downstream_check, drifting_odometry
-from pipeline.errors import PipelineError
-from stages.metrics import absolute_trajectory_error
+from schemas.errors import PipelineError
+from stages.evaluation.metrics import absolute_trajectory_error
 
 
 @pytest.fixture(scope="module")

@@ -100,7 +100,7 @@ def test_graph_loop_closures_match_the_edge_table(run_dir, verified, tmp_path):
 
 
 def test_gtsam_optimise_reduces_the_trajectory_error(run_dir, drifting_odometry, tmp_path):
-    from stages.metrics import absolute_trajectory_error
+    from stages.evaluation.metrics import absolute_trajectory_error
 
     odometry_path, odometry = drifting_odometry
     out, summary_path = tmp_path / "corrected.txt", tmp_path / "ate.json"
@@ -139,7 +139,7 @@ def zyx_euler_pose(vector) -> np.ndarray:
 def test_deepmapping2_folder(run_dir, sim_lidar, drifting_odometry, tmp_path):
     import open3d as o3d
 
-    from stages.readers import load_frame, open_dataset
+    from stages.io.dataset import load_frame, open_dataset
 
     odometry_path, odometry = drifting_odometry
     out = tmp_path / "dm2"
@@ -174,8 +174,9 @@ def test_deepmapping2_folder(run_dir, sim_lidar, drifting_odometry, tmp_path):
 
 def second_drive(sim_lidar: Path, out: Path, every: int = 3) -> Path:
     """Another pass through the same simulated town: every 3rd pose, 0.5 m to the side, new sensor noise."""
-    from stages.readers import open_dataset
-    from stages.simulate import build_world, render_lidar
+    from stages.io.dataset import open_dataset
+    from stages.sim.render import render_lidar
+    from stages.sim.world import build_world
 
     spec = open_dataset(sim_lidar)
     world = build_world(int(spec.sensor["seed"]), float(spec.sensor["world_extent_m"]))

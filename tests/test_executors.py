@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.executors import DaskExecutor, LocalExecutor
-from pipeline.errors import PipelineError
+from schemas.errors import PipelineError
 
 
 def _square(x):
@@ -47,7 +47,7 @@ def test_dask_executor_keeps_order_and_survives_a_dying_worker(dask_cluster, tmp
 
 def test_verify_is_identical_under_local_and_dask(dask_cluster, small_lidar_run, tmp_path):
     """The same candidate pairs through both executors give the same scores and poses."""
-    from stages.paircheck import FrameStore, pairs_array, run_sharded
+    from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
 
     run_dir = small_lidar_run
     ingest_entry = next(p.parent for p in (run_dir / "cache" / "ingest").glob("*/manifest.json"))

@@ -21,7 +21,8 @@ import pytest
 
 from pipeline import __version__
 from stages import export
-from stages.formats import EDGE_KINDS, edges_schema, frames_schema, invert_se3, read_table, se3_to_xyzrpy
+from stages.geometry.se3 import invert_se3, se3_to_xyzrpy
+from stages.io.formats import EDGE_KINDS, edges_schema, frames_schema, read_table
 
 ROOT = Path(__file__).resolve().parents[1]
 

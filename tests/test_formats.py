@@ -8,11 +8,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.errors import PipelineError
-from stages.formats import (atomic_write, edges_schema, frames_schema, invert_se3, read_table,
-                            read_table_metadata, rotation_to_quaternion, se3_to_xyzrpy,
-                            write_deepmapping2, write_g2o, write_graphml, write_table,
-                            xyzrpy_to_se3)
+from schemas.errors import PipelineError
+from stages.geometry.se3 import invert_se3, rotation_to_quaternion, se3_to_xyzrpy, xyzrpy_to_se3
+from stages.io.atomic import atomic_write
+from stages.io.formats import (edges_schema, frames_schema, read_table, read_table_metadata, write_deepmapping2,
+                               write_g2o, write_graphml, write_table)
 
 
 def random_poses(rng, n):

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.frames import (IMAGENET_MEAN, IMAGENET_STD, cloud_for_verification, cloud_network_input,
+from stages.io.frames import (IMAGENET_MEAN, IMAGENET_STD, cloud_for_verification, cloud_network_input,
                            panorama_gray, panorama_network_input)
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -194,7 +194,7 @@ def test_verification_cloud_real_carmen_scan():
     log = SHARED / "carmen" / "fhw-corrected.log.gz"
     if not log.is_file():
         pytest.skip(f"real data not present at {log}")
-    from stages.readers import load_frame, open_dataset
+    from stages.io.dataset import load_frame, open_dataset
 
     spec = open_dataset(log)
     xyz, normals = cloud_for_verification(load_frame(spec, 100), 0.05, 50.0, 0.5, 20)

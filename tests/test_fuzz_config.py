@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from pipeline.config import resolve_config
-from pipeline.errors import ConfigError, DatasetError
+from schemas.errors import ConfigError, DatasetError
 from schemas.config import VARIANTS, PipelineConfig
 
 
@@ -187,7 +187,7 @@ def escape_layout(tmp_path_factory) -> Path:
 
 
 def _open_with(root: Path, table: dict):
-    from stages.readers import open_dataset
+    from stages.io.dataset import open_dataset
 
     (root / "dataset.toml").write_text(tomli_w.dumps({"dataset": table}))
     try:

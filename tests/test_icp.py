@@ -5,8 +5,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from stages.icp import register_lidar_pair, yaw_of, yaw_seeds_from_scan_context
-from stages.scancontext import scan_context
+from stages.geometry.icp import register_lidar_pair, yaw_of, yaw_seeds_from_scan_context
+from stages.geometry.scancontext import scan_context
 
 KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti00_scans"
 
@@ -208,7 +208,7 @@ def test_yaw_of_reads_the_heading():
 
 
 def test_running_out_of_iterations_is_reported(monkeypatch):
-    import stages.icp as icp
+    import stages.geometry.icp as icp
 
     monkeypatch.setattr(icp, "COARSE_STAGES", ((8.0, 1),))  # leave most of the work to the fine pass
     src = room_outline()

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 
 from stages.calibrate import per_frame_thresholds
-from stages.labels import csr_contains, csr_pairs, pairs_to_csr, radius_csr, window_csr
+from stages.learning.labels import csr_contains, csr_pairs, pairs_to_csr, radius_csr, window_csr
 from stages.merge import merge_sets
-from stages.neighbours import feature_candidates, knn, temporal_thresholds
+from stages.retrieval.neighbours import feature_candidates, knn, temporal_thresholds
 from stages.temporal import temporal_sets
 from stages.verify import accept_pairs
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.formats import xyzrpy_to_se3
-from stages.metrics import (absolute_trajectory_error, edge_precision, ground_truth_neighbours,
+from stages.geometry.se3 import xyzrpy_to_se3
+from stages.evaluation.metrics import (absolute_trajectory_error, edge_precision, ground_truth_neighbours,
                             heading_diversity, recall_at_k, retrieve, revisit_coverage)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

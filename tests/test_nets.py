@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import PipelineError
-from stages.nets import (PanoramaNetVLAD, PointNetVLAD, build_network, load_model, network_from_spec,
+from schemas.errors import PipelineError
+from stages.learning.nets import (PanoramaNetVLAD, PointNetVLAD, build_network, load_model, network_from_spec,
                          network_spec, panorama_to_input, roll_azimuth, rotate_yaw, save_model)
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -2,7 +2,7 @@
 
 The scenes are rendered here: a ray-cast equirectangular panorama of a box room whose walls, floor and
 ceiling carry random textures (rectangles, checkers, noise). The renderer is written from the convention
-(not from stages.ransac), and one test checks it against np.roll so the translation test means something.
+(not from stages.geometry.orb), and one test checks it against np.roll so the translation test means something.
 """
 from __future__ import annotations
 
@@ -11,13 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from stages.ransac import (
-    heading_peaks,
-    panorama_keypoints,
-    pixel_to_bearing,
-    square_pixel_vertical_fov,
-    verify_panorama_pair,
-)
+from stages.geometry.orb import heading_peaks, panorama_keypoints, pixel_to_bearing, square_pixel_vertical_fov
+from stages.geometry.panorama import verify_panorama_pair
 
 ROOM_MIN = np.array([-4.0, -3.0, 0.0])
 ROOM_MAX = np.array([4.0, 3.0, 3.0])
@@ -171,7 +166,7 @@ def test_keypoints_cover_the_seam_and_follow_a_roll(centre_view):
 
 
 def test_keypoints_reject_a_non_image():
-    from pipeline.errors import DatasetError
+    from schemas.errors import DatasetError
 
     with pytest.raises(DatasetError):
         panorama_keypoints(np.zeros((4, 4, 4, 4), np.uint8))

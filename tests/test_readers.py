@@ -13,8 +13,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from pipeline.errors import DatasetError
-from stages.readers import MAX_POINTS, DatasetSpec, input_manifest, load_frame, open_dataset
+from schemas.errors import DatasetError
+from stages.io.clouds import MAX_POINTS
+from stages.io.dataset import DatasetSpec, input_manifest, load_frame, open_dataset
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 KITTI = SHARED / "kitti00_scans"

@@ -28,7 +28,7 @@ import pytest
 
 from bench.kill_resume import (FAST_ARGS, compare_runs, finished_nodes, plan_kills, reference_run, run_campaign,
                                same_value, start_run)
-from pipeline.errors import PipelineError
+from schemas.errors import PipelineError
 from pipeline.runner import MANIFEST, entry_problem
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,7 +97,7 @@ def test_sigkill_inside_stages_then_resume_gives_identical_exports(small_lidar, 
 def test_lidar_pair_checks_are_bit_reproducible(reference):
     """The premise of exact resume: a shard checked twice gives the same bits (open3d's multi-threaded
     ICP reductions once made poses differ in the last digits from run to run)."""
-    from stages.paircheck import FrameStore, check_params, check_shard, pairs_array
+    from stages.geometry.paircheck import FrameStore, check_params, check_shard, pairs_array
 
     store = FrameStore(entry_of(reference[0], "ingest"))
     src = np.repeat(np.arange(36), 3)
@@ -360,9 +360,9 @@ def test_malicious_checkpoints_are_refused_not_executed(small_lidar, reference, 
     import torch
 
     from pipeline.job import run_job
-    from stages.embedding import embed_dataset
-    from stages.nets import build_network
-    from stages.training import load_checkpoint, make_optimizer
+    from stages.learning.embedding import embed_dataset
+    from stages.learning.nets import build_network
+    from stages.learning.training import load_checkpoint, make_optimizer
 
     marker = tmp_path / "pwned"
     probe = tmp_path / "probe"

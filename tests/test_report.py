@@ -7,8 +7,8 @@ import re
 import numpy as np
 import pytest
 
-from pipeline.errors import PipelineError
-from stages.report import (plot_edges, plot_metric_curves, plot_query_examples,
+from schemas.errors import PipelineError
+from stages.evaluation.report import (plot_edges, plot_metric_curves, plot_query_examples,
                            plot_trajectory_values, write_html_report)
 
 

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from pipeline.errors import EXIT_LOCKED, PipelineError
+from schemas.errors import EXIT_LOCKED, PipelineError
 from pipeline.runner import Node, Runner, RunLock, compute_keys, downstream_of, entry_problem
 
 CALLS: list[str] = []

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stages.scancontext import (ring_key, scan_context, scan_context_distance, scan_context_distances,
+from stages.geometry.scancontext import (ring_key, scan_context, scan_context_distance, scan_context_distances,
                                 shift_to_yaw)
 
 

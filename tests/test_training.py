@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.errors import PipelineError
-from stages.nets import build_network
-from stages.training import (_draw_negatives, embed, lazy_triplet_loss, load_checkpoint, make_optimizer,
+from schemas.errors import PipelineError
+from stages.learning.nets import build_network
+from stages.learning.training import (_draw_negatives, embed, lazy_triplet_loss, load_checkpoint, make_optimizer,
                              save_checkpoint, train_epoch)
 
 

@@ -121,7 +121,7 @@ def retrieve(descriptors, k: int, exclude_window: int, runs=None) -> tuple[np.nd
     """
     import faiss
 
-    from stages.neighbours import as_space
+    from stages.retrieval.neighbours import as_space
 
     space = as_space(descriptors)
     x = np.ascontiguousarray(np.asarray(space.vectors, dtype=np.float32))

@@ -1,41 +1,12 @@
-"""Geometric verification of panorama pairs: ORB keypoints, heading (roll) estimate, bearing RANSAC.
-
-A revisit can come from any heading, so nothing here assumes aligned images. The heading change is first
-read off the matches' column differences (a circular histogram: under a pure yaw every match moves by the
-same number of columns), then a geometric model is fitted with RANSAC on spherical bearings:
-
-* a planar-motion essential matrix E = [t]x Rz(yaw), t horizontal (2-point minimal solver, plus 1-point
-  hypotheses seeded with the roll estimate), locally optimised; when it leaves evidence of misfit, a free
-  5-DoF (R, t) model (refined from it, and an 8-point RANSAC on bearings) that is kept only when it
-  explains clearly more matches (tilted cameras, height changes);
-* a rotation-only model (pure heading change, e.g. np.roll of the panorama), where E is degenerate.
-
-The rotation-only model wins when it explains nearly as many matches as the essential one; then the
-translation is not observable and is reported as zeros.
-
-Errors are angles: the epipolar error of a match is the (symmetric) angle between a bearing and the
-epipolar plane of its partner; the rotation error is the angle between a bearing and its rotated partner.
-"""
+"""Models fitted with RANSAC on spherical bearings: the planar-motion essential matrix (2-point and seeded
+1-point hypotheses, local optimisation), a free 5-DoF model (8-point), and the rotation-only model."""
 from __future__ import annotations
 
 import math
 
-import cv2
 import numpy as np
 
-from pipeline.errors import DatasetError
 
-# ORB pyramid parameters (OpenCV defaults); the seam margin below is derived from them.
-ORB_SCALE_FACTOR = 1.2
-ORB_LEVELS = 8
-ORB_EDGE_THRESHOLD = 31
-ORB_PATCH_SIZE = 31
-ORB_FAST_THRESHOLD = 20
-DESCRIPTOR_BYTES = 32
-
-ROLL_BIN_DEG = 1.0  # column-difference histogram resolution
-ROLL_PEAKS = 3  # heading seeds taken from the histogram (repeated structure can make the top peak wrong)
-ROLL_PEAK_SEPARATION_DEG = 6.0
 ONE_POINT_SEEDS_PER_PEAK = 32  # seeded 1-point translation hypotheses per heading peak
 RANSAC_CHUNK = 64  # 2-point samples scored at once (vectorised); adaptive stop checked after each chunk
 RANSAC_CONFIDENCE = 0.999
@@ -44,97 +15,8 @@ ROTATION_THRESHOLD_FACTOR = 1.25  # a 2D error needs a wider gate than a 1D one 
 ROTATION_ONLY_SHARE = 0.85  # rotation-only wins when it has >= this share of the essential inliers
 GENERAL_MODEL_GAIN = 1.10  # the 5-DoF fit must explain this many times the planar inliers (+2) to be kept
 GENERAL_RANSAC_BELOW_SHARE = 0.75  # 8-point RANSAC is run when the planar model explains fewer matches
-AZIMUTH_SECTORS = 16
-MIN_INLIER_SECTORS = 3  # ok needs inliers spread over at least this many azimuth sectors
 GENERAL_MIN_INLIERS = 16  # twice the 8-point sample: fewer is what a free model fits to random matches
 
-_EMPTY_XY = np.zeros((0, 2), np.float32)
-_EMPTY_DESC = np.zeros((0, DESCRIPTOR_BYTES), np.uint8)
-
-
-# --------------------------------------------------------------------------------------------- keypoints
-def seam_margin() -> int:
-    """Pixels of circular padding that give every ORB pyramid level full context across the seam."""
-    return int(math.ceil(ORB_EDGE_THRESHOLD * ORB_SCALE_FACTOR ** (ORB_LEVELS - 1))) + 2
-
-
-def panorama_keypoints(
-    gray: np.ndarray, n_features: int = 1000, *, upright: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
-    """ORB keypoints of an equirectangular panorama: ((M,2) float32 pixel (u, v), (M,32) uint8 descriptors).
-
-    The image is padded circularly left/right (the panorama wraps) and by reflection top/bottom, so
-    features on the seam and near the top/bottom rows are found; keypoints detected in the padding are
-    copies of ones in the image and are dropped. `upright` computes descriptors at angle 0: yaw and planar
-    motion do not rotate image patches, and upright BRIEF is more distinctive. An RGB (h,w,3) image is
-    converted to gray. Too small or featureless images give empty arrays, never None.
-    """
-    image = np.asarray(gray)
-    if image.ndim == 3 and image.shape[2] in (3, 4):
-        image = cv2.cvtColor(np.ascontiguousarray(image[..., :3]), cv2.COLOR_RGB2GRAY)
-    if image.ndim != 2:
-        raise DatasetError(f"expected a (h, w) gray or (h, w, 3) RGB image, got shape {image.shape}",
-                           where="panorama image")
-    if image.dtype != np.uint8:
-        raise DatasetError(f"expected uint8 pixels, got {image.dtype}", where="panorama image")
-    height, width = image.shape
-    if n_features <= 0 or height < 8 or width < 8:
-        return _EMPTY_XY.copy(), _EMPTY_DESC.copy()
-
-    margin = seam_margin()
-    padded = np.pad(image, ((0, 0), (margin, margin)), mode="wrap")
-    padded = np.ascontiguousarray(np.pad(padded, ((margin, margin), (0, 0)), mode="symmetric"))
-    # ORB spreads its budget over the whole padded area; ask for more so ~n_features land in the image.
-    area_ratio = padded.size / image.size
-    orb = cv2.ORB_create(
-        nfeatures=int(math.ceil(n_features * area_ratio)), scaleFactor=ORB_SCALE_FACTOR,
-        nlevels=ORB_LEVELS, edgeThreshold=ORB_EDGE_THRESHOLD, patchSize=ORB_PATCH_SIZE,
-        fastThreshold=ORB_FAST_THRESHOLD,
-    )
-    keypoints = orb.detect(padded, None)
-    if not keypoints:
-        return _EMPTY_XY.copy(), _EMPTY_DESC.copy()
-    pts = np.array([kp.pt for kp in keypoints], np.float64) - margin
-    # Pixel centres are at integer coordinates; each image location appears exactly once in this range.
-    inside = (pts[:, 0] >= -0.5) & (pts[:, 0] < width - 0.5) & (pts[:, 1] >= -0.5) & (pts[:, 1] < height - 0.5)
-    kept = [keypoints[i] for i in np.flatnonzero(inside)]
-    kept.sort(key=lambda kp: -kp.response)
-    kept = kept[:n_features]
-    if upright:
-        for kp in kept:
-            kp.angle = 0.0
-    if not kept:
-        return _EMPTY_XY.copy(), _EMPTY_DESC.copy()
-    kept, descriptors = orb.compute(padded, kept)
-    if descriptors is None or len(kept) == 0:
-        return _EMPTY_XY.copy(), _EMPTY_DESC.copy()
-    uv = np.array([kp.pt for kp in kept], np.float64) - margin
-    uv[:, 0] = np.mod(uv[:, 0], width)
-    return uv.astype(np.float32), np.ascontiguousarray(descriptors, dtype=np.uint8)
-
-
-# ---------------------------------------------------------------------------------------------- geometry
-def square_pixel_vertical_fov(width: int, height: int) -> float:
-    """Vertical field of view of an equirectangular image with square pixels (2:1 -> pi), at most pi."""
-    return min(math.pi, 2.0 * math.pi * height / width)
-
-
-def pixel_to_bearing(uv: np.ndarray, width: int, height: int, vertical_fov: float = math.pi) -> np.ndarray:
-    """Unit bearing vectors (M,3) in the sensor frame (x forward, y left, z up) of pixels (u, v).
-
-    az = pi - 2 pi (u + 0.5) / W (u = W/2 looks forward, azimuth grows to the left);
-    el = (0.5 - (v + 0.5) / H) * vertical_fov (top row looks up).
-    """
-    uv = np.asarray(uv, np.float64).reshape(-1, 2)
-    azimuth = math.pi - 2.0 * math.pi * (uv[:, 0] + 0.5) / width
-    elevation = (0.5 - (uv[:, 1] + 0.5) / height) * vertical_fov
-    cos_el = np.cos(elevation)
-    return np.stack([cos_el * np.cos(azimuth), cos_el * np.sin(azimuth), np.sin(elevation)], axis=1)
-
-
-def _wrap_angle(angle: float) -> float:
-    wrapped = math.atan2(math.sin(angle), math.cos(angle))
-    return math.pi if wrapped <= -math.pi + 1e-12 else wrapped
 
 
 def _rot_z(yaw: float) -> np.ndarray:
@@ -149,63 +31,6 @@ def _exp_so3(omega: np.ndarray) -> np.ndarray:
     k = omega / angle
     kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
     return np.eye(3) + math.sin(angle) * kx + (1.0 - math.cos(angle)) * (kx @ kx)
-
-
-# ------------------------------------------------------------------------------------------------ matching
-def match_descriptors(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray]:
-    """Mutual nearest neighbours under Hamming distance that pass Lowe's ratio test: (idx_a, idx_b)."""
-    empty = np.zeros(0, np.int64)
-    if len(desc_a) < 2 or len(desc_b) < 2:
-        return empty, empty.copy()
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=False)
-    idx_a, idx_b = [], []
-    for pair in matcher.knnMatch(desc_a, desc_b, k=2):
-        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            idx_a.append(pair[0].queryIdx)
-            idx_b.append(pair[0].trainIdx)
-    if not idx_a:
-        return empty, empty.copy()
-    idx_a, idx_b = np.asarray(idx_a, np.int64), np.asarray(idx_b, np.int64)
-    # Mutual check, only for the b's that survived the ratio test (a fraction of the backward search).
-    candidates_b = np.unique(idx_b)
-    best_a_of_b = np.full(len(desc_b), -1, np.int64)
-    for m in matcher.match(np.ascontiguousarray(desc_b[candidates_b]), desc_a):
-        best_a_of_b[candidates_b[m.queryIdx]] = m.trainIdx
-    mutual = best_a_of_b[idx_b] == idx_a
-    return idx_a[mutual], idx_b[mutual]
-
-
-def heading_peaks(u_a: np.ndarray, u_b: np.ndarray, width: int, n_peaks: int = ROLL_PEAKS) -> np.ndarray:
-    """Candidate heading changes (rad, best first) from matched columns: peaks of a circular histogram.
-
-    A heading change d moves image content by d*W/(2 pi) columns to the right, so u_b - u_a ~ d*W/(2 pi)
-    for every distant point; parallax of near points spreads the votes but rarely moves the mode far.
-    """
-    if len(u_a) == 0:
-        return np.zeros(0)
-    shifts = np.mod((np.asarray(u_b, np.float64) - np.asarray(u_a, np.float64)) * (2.0 * math.pi / width),
-                    2.0 * math.pi)
-    n_bins = int(round(360.0 / ROLL_BIN_DEG))
-    bin_width = 2.0 * math.pi / n_bins
-    counts = np.bincount(np.minimum((shifts / bin_width).astype(np.int64), n_bins - 1), minlength=n_bins)
-    kernel = np.array([1.0, 2.0, 3.0, 2.0, 1.0])
-    smoothed = sum(w * np.roll(counts, k - 2) for k, w in enumerate(kernel))
-    separation = max(1, int(round(ROLL_PEAK_SEPARATION_DEG / ROLL_BIN_DEG)))
-    peaks = []
-    order = np.argsort(-smoothed, kind="stable")
-    for b in order:
-        if smoothed[b] <= 0 or len(peaks) >= n_peaks:
-            break
-        if any(min(abs(b - p), n_bins - abs(b - p)) < separation for p in peaks):
-            continue
-        peaks.append(int(b))
-    headings = []
-    for b in peaks:
-        centre = (b + 0.5) * bin_width
-        near = np.abs(np.angle(np.exp(1j * (shifts - centre)))) <= 2.0 * bin_width
-        mean = np.angle(np.exp(1j * shifts[near]).sum()) if near.any() else centre
-        headings.append(_wrap_angle(float(mean)))
-    return np.asarray(headings)
 
 
 # ------------------------------------------------------------------------------------------------- models
@@ -563,116 +388,3 @@ def _fit_rotation_only(fa, fb, headings, threshold):
     if free_mask.sum() >= GENERAL_MODEL_GAIN * count + 2:
         return free, free_mask
     return rotation, mask
-
-
-# ------------------------------------------------------------------------------------------ verification
-def _result(ok, reason, inliers=0, matches=0, yaw=0.0, transform=None, model="none", roll_estimate=float("nan"),
-            sectors=0):
-    return {
-        "ok": bool(ok),
-        "reason": reason,
-        "inliers": int(inliers),
-        "inlier_ratio": float(inliers / matches) if matches else 0.0,
-        "matches": int(matches),
-        "yaw": float(yaw),
-        "transform": np.eye(4) if transform is None else transform,
-        "model": model,
-        "roll_estimate": float(roll_estimate),
-        "inlier_sectors": int(sectors),
-    }
-
-
-def _check_side(xy, desc, name):
-    xy = np.asarray(xy)
-    desc = np.asarray(desc)
-    if xy.ndim != 2 or xy.shape[1] != 2:
-        return None, None, f"invalid input: {name} keypoints must be (M,2), got {xy.shape}"
-    if desc.ndim != 2 or desc.shape[0] != xy.shape[0] or (desc.shape[0] and desc.shape[1] != DESCRIPTOR_BYTES):
-        return None, None, f"invalid input: {name} descriptors must be ({xy.shape[0]},32), got {desc.shape}"
-    if desc.dtype != np.uint8:
-        return None, None, f"invalid input: {name} descriptors must be uint8, got {desc.dtype}"
-    if not np.all(np.isfinite(xy)):
-        return None, None, f"invalid input: {name} keypoints contain non-finite values"
-    return xy.astype(np.float64), np.ascontiguousarray(desc), ""
-
-
-def verify_panorama_pair(
-    xy_a: np.ndarray, desc_a: np.ndarray, xy_b: np.ndarray, desc_b: np.ndarray, width: int, height: int, *,
-    ratio: float = 0.8, ransac_threshold_deg: float = 1.0, ransac_iterations: int = 500,
-    min_matches: int = 12, seed: int = 0, vertical_fov: float | None = None,
-) -> dict:
-    """Geometric check of two panoramas from their ORB keypoints (see panorama_keypoints).
-
-    Returns a dict: ok, reason ("" when ok), inliers, inlier_ratio (inliers / matches), matches (mutual
-    ratio-test matches), yaw (heading change mapping frame b into a, wrapped to (-pi, pi]), transform (4x4:
-    rotation mapping b's bearings into a's frame, unit translation direction of b's origin in a, or zeros
-    when the pair is explained by a pure rotation), model ("rotation", "essential-planar",
-    "essential-general" or "none"), roll_estimate (heading from the column histogram alone) and
-    inlier_sectors (of 16 azimuth sectors of a, those holding >= 2 inliers). ok needs >= min_matches
-    matches, >= min_matches inliers and inliers in >= 3 sectors. vertical_fov defaults to square pixels
-    (2 pi H / W, at most pi). Deterministic for a seed; degenerate input never raises.
-    """
-    xa, da, problem = _check_side(xy_a, desc_a, "a")
-    if not problem:
-        xb, db, problem = _check_side(xy_b, desc_b, "b")
-    if not problem and (int(width) <= 0 or int(height) <= 0):
-        problem = f"invalid input: image size {width}x{height}"
-    if problem:
-        return _result(False, problem)
-    if len(xa) == 0 or len(xb) == 0:
-        return _result(False, "no keypoints")
-    if len(xa) < 2 or len(xb) < 2:
-        return _result(False, "too few keypoints")
-    fov = square_pixel_vertical_fov(width, height) if vertical_fov is None else float(vertical_fov)
-
-    idx_a, idx_b = match_descriptors(da, db, ratio)
-    n_matches = len(idx_a)
-    if n_matches < max(min_matches, 3):
-        return _result(False, "too few matches", matches=n_matches)
-    uv_a, uv_b = xa[idx_a], xb[idx_b]
-    headings = heading_peaks(uv_a[:, 0], uv_b[:, 0], width)
-    roll = float(headings[0])
-    fa = pixel_to_bearing(uv_a, width, height, fov)
-    fb = pixel_to_bearing(uv_b, width, height, fov)
-    threshold = math.radians(ransac_threshold_deg)
-    rng = np.random.default_rng(seed)
-
-    rotation_fit = _fit_rotation_only(fa, fb, headings, 2.0 * math.sin(0.5 * threshold * ROTATION_THRESHOLD_FACTOR))
-    essential_fit = _fit_essential(fa, fb, headings, math.sin(threshold), max(int(ransac_iterations), 1), rng)
-
-    n_rotation = int(rotation_fit[1].sum()) if rotation_fit is not None else 0
-    n_essential = int(essential_fit[2].sum()) if essential_fit is not None else 0
-    transform = np.eye(4)
-    if rotation_fit is not None and (essential_fit is None or n_rotation >= ROTATION_ONLY_SHARE * n_essential):
-        transform[:3, :3] = rotation_fit[0]
-        transform[:3, 3] = 0.0
-        n_inliers, model, mask = n_rotation, "rotation", rotation_fit[1]
-    elif essential_fit is not None:
-        rotation, translation, mask, model = essential_fit
-        # Sign of t: a point seen from b (at t) lies further from the direction of t than seen from a.
-        rotated_b = fb[mask] @ rotation.T
-        ahead = np.sign(fa[mask] @ translation - rotated_b @ translation)
-        if ahead.sum() < 0:
-            translation = -translation
-        transform[:3, :3] = rotation
-        transform[:3, 3] = translation
-        n_inliers = n_essential
-    else:
-        return _result(False, "no model", matches=n_matches, roll_estimate=roll)
-    yaw = _wrap_angle(math.atan2(transform[1, 0], transform[0, 0]))
-    sectors = inlier_sectors(uv_a[mask, 0], width)
-    if n_inliers < min_matches:
-        reason = "too few inliers"
-    elif sectors < MIN_INLIER_SECTORS:
-        reason = "inliers bunched in a narrow part of the view"
-    else:
-        reason = ""
-    return _result(not reason, reason, n_inliers, n_matches, yaw, transform, model, roll, sectors)
-
-
-def inlier_sectors(u: np.ndarray, width: int) -> int:
-    """Azimuth sectors (of AZIMUTH_SECTORS) holding at least 2 inliers: one repeated texture patch
-    (a tiled wall, a row of windows) can give many consistent matches, but only in one or two sectors."""
-    sector = np.minimum((np.mod(np.asarray(u, np.float64), width) * AZIMUTH_SECTORS / width).astype(np.int64),
-                        AZIMUTH_SECTORS - 1)
-    return int((np.bincount(sector, minlength=AZIMUTH_SECTORS) >= 2).sum())

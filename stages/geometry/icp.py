@@ -11,7 +11,7 @@ import math
 import numpy as np
 import open3d as o3d
 
-from stages.scancontext import scan_context_distances, shift_to_yaw
+from stages.geometry.scancontext import scan_context_distances, shift_to_yaw
 
 _reg = o3d.pipelines.registration
 _POINT_TO_PLANE = _reg.TransformationEstimationPointToPlane()

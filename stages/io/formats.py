@@ -1,4 +1,4 @@
-"""Export formats: Parquet tables, GraphML, g2o and DeepMapping2 inputs, plus SE(3) helpers.
+"""Export formats: Parquet tables, GraphML, g2o and DeepMapping2 inputs (SE(3) helpers: stages.geometry.se3).
 
 Pose conventions (shared by the whole pipeline):
 - A pose is a 4x4 float64 sensor-to-world matrix, z up.
@@ -9,95 +9,16 @@ Pose conventions (shared by the whole pipeline):
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 
-from pipeline.errors import PipelineError
-from pipeline.runner import fsync_dir
+from schemas.errors import PipelineError
+from stages.geometry.se3 import invert_se3, rotation_to_quaternion, se3_to_xyzrpy
+from stages.io.atomic import atomic_write
 
 EDGE_KINDS = ("temporal", "verified", "retrieved")
-
-
-# --------------------------------------------------------------------------- SE(3) helpers
-def xyzrpy_to_se3(xyzrpy) -> np.ndarray:
-    """(..., 6) x, y, z, roll, pitch, yaw -> (..., 4, 4), R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    v = np.asarray(xyzrpy, dtype=np.float64)
-    roll, pitch, yaw = v[..., 3], v[..., 4], v[..., 5]
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    T = np.zeros(v.shape[:-1] + (4, 4))
-    T[..., 0, 0] = cy * cp
-    T[..., 0, 1] = cy * sp * sr - sy * cr
-    T[..., 0, 2] = cy * sp * cr + sy * sr
-    T[..., 1, 0] = sy * cp
-    T[..., 1, 1] = sy * sp * sr + cy * cr
-    T[..., 1, 2] = sy * sp * cr - cy * sr
-    T[..., 2, 0] = -sp
-    T[..., 2, 1] = cp * sr
-    T[..., 2, 2] = cp * cr
-    T[..., :3, 3] = v[..., :3]
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def se3_to_xyzrpy(T) -> np.ndarray:
-    """(..., 4, 4) -> (..., 6) x, y, z, roll, pitch, yaw (ZYX; pitch in [-pi/2, pi/2])."""
-    T = np.asarray(T, dtype=np.float64)
-    R = T[..., :3, :3]
-    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    pitch = np.arctan2(-R[..., 2, 0], np.hypot(R[..., 0, 0], R[..., 1, 0]))
-    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    return np.concatenate([T[..., :3, 3], np.stack([roll, pitch, yaw], axis=-1)], axis=-1)
-
-
-def invert_se3(T) -> np.ndarray:
-    """Inverse of rigid transforms (..., 4, 4) without a general matrix inverse."""
-    T = np.asarray(T, dtype=np.float64)
-    R_t = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = R_t
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", R_t, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
-
-
-def rotation_to_quaternion(R) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (qx, qy, qz, qw), qw >= 0.
-
-    Picks the numerically largest of the four candidate components per matrix (Shepperd)."""
-    R = np.asarray(R, dtype=np.float64)
-    shape = R.shape[:-2]
-    R = R.reshape(-1, 3, 3)
-    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
-    trace = m00 + m11 + m22
-    q = np.empty((R.shape[0], 4))
-    case = np.argmax(np.stack([trace, m00, m11, m22], axis=1), axis=1)
-
-    c = case == 0
-    s = 2.0 * np.sqrt(np.maximum(1.0 + trace[c], 1e-300))
-    q[c] = np.stack([(R[c, 2, 1] - R[c, 1, 2]) / s, (R[c, 0, 2] - R[c, 2, 0]) / s,
-                     (R[c, 1, 0] - R[c, 0, 1]) / s, 0.25 * s], axis=1)
-    c = case == 1
-    s = 2.0 * np.sqrt(np.maximum(1.0 + m00[c] - m11[c] - m22[c], 1e-300))
-    q[c] = np.stack([0.25 * s, (R[c, 0, 1] + R[c, 1, 0]) / s, (R[c, 0, 2] + R[c, 2, 0]) / s,
-                     (R[c, 2, 1] - R[c, 1, 2]) / s], axis=1)
-    c = case == 2
-    s = 2.0 * np.sqrt(np.maximum(1.0 - m00[c] + m11[c] - m22[c], 1e-300))
-    q[c] = np.stack([(R[c, 0, 1] + R[c, 1, 0]) / s, 0.25 * s, (R[c, 1, 2] + R[c, 2, 1]) / s,
-                     (R[c, 0, 2] - R[c, 2, 0]) / s], axis=1)
-    c = case == 3
-    s = 2.0 * np.sqrt(np.maximum(1.0 - m00[c] - m11[c] + m22[c], 1e-300))
-    q[c] = np.stack([(R[c, 0, 2] + R[c, 2, 0]) / s, (R[c, 1, 2] + R[c, 2, 1]) / s, 0.25 * s,
-                     (R[c, 1, 0] - R[c, 0, 1]) / s], axis=1)
-
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 3] < 0] *= -1.0
-    return q.reshape(shape + (4,))
 
 
 # --------------------------------------------------------------------------- Parquet
@@ -129,38 +50,6 @@ def frames_schema() -> pa.Schema:
         pa.field("gt_z", pa.float64()),
         pa.field("gt_yaw", pa.float64()),
     ])
-
-
-def _read_umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-# read once at import: os.umask is process-wide, toggling it later could race with other threads
-_UMASK = _read_umask()
-
-
-def atomic_write(path: Path, write) -> None:
-    """Call write(tmp_path), fsync it, then rename it onto `path`; no partial file is ever left."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the usual file mode
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise PipelineError(f"cannot write: {exc.strerror or exc}", where=path) from exc
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_dir(path.parent)
 
 
 def write_table(path, table: pa.Table, metadata: dict[str, str]) -> None:

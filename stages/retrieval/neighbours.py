@@ -9,7 +9,7 @@ from typing import Callable
 
 import numpy as np
 
-from stages.labels import CSR, csr_contains, csr_pairs
+from stages.learning.labels import CSR, csr_contains, csr_pairs
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from pipeline.errors import PipelineError
-from stages.nets import atomic_write_bytes, load_into, load_state, network_spec, roll_azimuth, rotate_yaw
+from schemas.errors import PipelineError
+from stages.learning.nets import atomic_write_bytes, load_into, load_state, network_spec, roll_azimuth, rotate_yaw
 
 # Sizes measured to train one epoch over 2,000 frames in well under 60 s on 2 CPU cores (bench/bench_train.py).
 DEFAULT_QUERIES_PER_BATCH = 16

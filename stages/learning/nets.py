@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipeline.errors import PipelineError
+from schemas.errors import PipelineError
 
 MODALITIES = ("lidar", "panorama")
 DEFAULT_LIDAR_POINTS = 1024  # points per cloud fed to PointNetVLAD
@@ -204,7 +204,7 @@ def network_from_spec(spec: dict[str, Any]) -> nn.Module:
 
 def atomic_write_bytes(path: Path, write) -> None:
     """Write through a temp file in the same directory, fsync, rename: readers never see half a file."""
-    from stages.formats import atomic_write
+    from stages.io.atomic import atomic_write
 
     # Serialise in memory first: torch.save on a full disk fails with a RuntimeError from its zip writer
     # ("unexpected pos ..."), a plain write gives the OSError (ENOSPC) that names the file.

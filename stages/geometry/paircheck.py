@@ -59,7 +59,7 @@ def check_shard(task: dict) -> pa.Table:
     if task["modality"] == "lidar":
         import open3d as o3d
 
-        from stages.icp import PreparedCloud, register_prepared, yaw_seeds_from_scan_context
+        from stages.geometry.icp import PreparedCloud, register_prepared, yaw_seeds_from_scan_context
 
         prepared: dict[int, PreparedCloud] = {}  # a frame is in several pairs: cleaned and converted once
 
@@ -75,7 +75,7 @@ def check_shard(task: dict) -> pa.Table:
     else:
         import cv2
 
-        from stages.ransac import verify_panorama_pair
+        from stages.geometry.panorama import verify_panorama_pair
 
         cv2.setNumThreads(1)  # one thread per worker; the executor runs one worker per core
     for a, b in pairs:

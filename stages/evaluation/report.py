@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import PipelineError
-from stages.formats import atomic_write
+from schemas.errors import PipelineError
+from stages.io.atomic import atomic_write
 
 
 def _pyplot():

@@ -5,11 +5,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import DatasetError
+from schemas.errors import DatasetError
 
 
 def network_input(raw: np.ndarray, index: int, modality: str, p: dict) -> np.ndarray:
-    from stages.frames import cloud_network_input, panorama_network_input
+    from stages.io.frames import cloud_network_input, panorama_network_input
 
     if modality == "lidar":
         return cloud_network_input(raw, p["lidar_points"], p["min_range"], p["max_range"], seed=index)
@@ -17,9 +17,9 @@ def network_input(raw: np.ndarray, index: int, modality: str, p: dict) -> np.nda
 
 
 def embed_dataset(model_dir: Path, dataset_dir: Path, out: Path, batch: int = 64) -> tuple[int, int]:
-    from stages.nets import load_model
-    from stages.readers import load_frame, open_dataset
-    from stages.training import embed
+    from stages.learning.nets import load_model
+    from stages.io.dataset import load_frame, open_dataset
+    from stages.learning.training import embed
 
     if (Path(model_dir) / "baseline.json").is_file():
         raise DatasetError("this model folder holds a training-free baseline (scancontext / vlad); `embed` needs "

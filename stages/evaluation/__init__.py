@@ -1,0 +1,1 @@
+"""Evaluation: retrieval and graph metrics against ground truth, and the HTML report."""
