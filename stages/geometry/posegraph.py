@@ -1,0 +1,377 @@
+"""Odometry and a robust pose graph: which verified loop closures agree with the motion between them.
+
+Pure algorithms on plain arrays (numpy + GTSAM); no config object, no files.
+
+- chain_odometry: a trajectory from registrations of nearby frames (i -> i+1 first, i -> i+2.. when that
+  one failed), in the first frame's coordinates.
+- pairwise_consistency + max_clique: PCM (Mangelson et al., "Pairwise Consistent Measurement Set
+  Maximization for Robust Multi-robot Map Merging", ICRA 2018). Closure c between frames i and j implies a
+  world-frame correction W_c = X_i Z_c X_j^-1 of the odometry X; two closures agree when their
+  corrections agree up to the odometry drift accumulated between them (a chi-square test on the loop
+  X_j^-1 W_a^-1 W_b X_j). The largest mutually consistent set is kept.
+- optimise: GTSAM pose graph (Pose2 for planar motion, Pose3 for 6-DoF) of the odometry steps (known
+  inliers) and the closures, solved with graduated non-convexity (GncLMOptimizer, truncated least squares;
+  Yang et al., RA-L 2020). Closures whose final GNC weight is below 0.5 are outliers.
+- check_closures: the whole check: PCM (optional) then GNC over what PCM kept.
+
+Poses are 4x4 sensor-to-world; a closure (i, j, Z) has Z = inv(X_i) @ X_j (maps j's points into i's frame),
+the convention of edges.parquet. Rotation-only closures (panoramas: no metric translation) constrain the
+heading only; their translation is ignored by both tests.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+METHODS = ("pcm+gnc", "gnc", "pcm", "none")
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Standard deviations: odometry per step between consecutive frames, closures per measurement."""
+    odom_t: float = 0.05  # metres per step
+    odom_r: float = 0.01  # radians per step
+    closure_t: float = 0.2  # metres
+    closure_r: float = 0.05  # radians
+
+
+@dataclass
+class ConsistencyResult:
+    consistent: np.ndarray  # (K,) bool, per closure
+    poses: np.ndarray  # (N,4,4) optimised trajectory (the odometry when there is nothing to optimise)
+    pcm_kept: np.ndarray  # (K,) bool: in the largest pairwise-consistent set (all True without PCM)
+    gnc_weight: np.ndarray  # (K,) float: final GNC weight (nan for closures GNC did not see)
+    seconds: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------------
+# small SE(3) helpers on (..., 4, 4) arrays
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(T)
+    R = T[..., :3, :3]
+    Rt = np.swapaxes(R, -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _angle(R: np.ndarray) -> np.ndarray:
+    """Rotation angle of (..., 3, 3) rotation matrices, radians 0..pi."""
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def se2(x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
+
+
+def planarise(T: np.ndarray) -> np.ndarray:
+    """The (x, y, yaw) part of (..., 4, 4) transforms as 4x4 (z, roll, pitch dropped)."""
+    T = np.asarray(T, dtype=np.float64)
+    yaw = np.arctan2(T[..., 1, 0], T[..., 0, 0])
+    out = np.zeros(T.shape[:-2] + (4, 4))
+    out[..., 0, 0] = out[..., 1, 1] = np.cos(yaw)
+    out[..., 1, 0] = np.sin(yaw)
+    out[..., 0, 1] = -np.sin(yaw)
+    out[..., 2, 2] = out[..., 3, 3] = 1.0
+    out[..., :2, 3] = T[..., :2, 3]
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# odometry
+
+
+def chain_odometry(n: int, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, ok: np.ndarray | None = None,
+                   runs: np.ndarray | None = None, max_gap: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Trajectory (N,4,4) from registrations of nearby frames, and (N,) bool: frame i had no usable edge.
+
+    Frame i is placed from the closest earlier frame j (i - max_gap <= j < i, same run) whose registration
+    (j, i) succeeded: X_i = X_j @ T_ji. With none, it repeats X_{i-1} (a gap, flagged). Each run starts at
+    the end of the previous one (the runs are not registered to each other; closures may join them).
+    Edges may come in either orientation: (i, j) with i > j is inverted."""
+    src = np.asarray(src, dtype=np.int64)
+    dst = np.asarray(dst, dtype=np.int64)
+    relative = np.asarray(relative, dtype=np.float64).reshape(-1, 4, 4)
+    ok = np.ones(len(src), dtype=bool) if ok is None else np.asarray(ok, dtype=bool)
+    flip = src > dst
+    a, b = np.where(flip, dst, src), np.where(flip, src, dst)
+    rel = relative.copy()
+    rel[flip] = _inv(relative[flip])
+    keep = ok & (a != b) & (b - a <= max_gap) & np.isfinite(rel).all(axis=(1, 2))
+    runs = np.zeros(n, dtype=np.int64) if runs is None else np.asarray(runs)
+    best: dict[int, tuple[int, np.ndarray]] = {}
+    for j, i, T in zip(a[keep], b[keep], rel[keep]):
+        if runs[j] != runs[i]:
+            continue
+        prev = best.get(int(i))
+        if prev is None or j > prev[0]:
+            best[int(i)] = (int(j), T)
+    poses = np.empty((n, 4, 4))
+    gap = np.zeros(n, dtype=bool)
+    if n == 0:
+        return poses, gap
+    poses[0] = np.eye(4)
+    for i in range(1, n):
+        found = best.get(i)
+        if found is not None and runs[i] == runs[i - 1]:
+            poses[i] = poses[found[0]] @ found[1]
+        else:
+            poses[i] = poses[i - 1]
+            gap[i] = runs[i] == runs[i - 1]
+    return poses, gap
+
+
+def relative_to_first(poses: np.ndarray) -> np.ndarray:
+    """Poses expressed in the first frame's coordinates (X_0 = identity)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    return _inv(poses[0])[None] @ poses if len(poses) else poses
+
+
+# --------------------------------------------------------------------------------------------------
+# PCM
+
+
+def _path_length(poses: np.ndarray) -> np.ndarray:
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray,
+                         noise: Noise, *, dof: int = 3, rotation_only: np.ndarray | None = None,
+                         probability: float = 0.99, runs: np.ndarray | None = None,
+                         chunk: int = 256) -> np.ndarray:
+    """(K,K) bool: closures a and b agree with each other and the odometry between them (diagonal True).
+
+    The loop a -> odometry -> b -> odometry is tested with a chi-square test (`probability`, 2 or 3 degrees
+    of freedom in the plane, 6 in 3D). Its covariance: both closures' noise plus the odometry drift over the
+    steps between them (s steps: s * odom_t^2 in translation, s * odom_r^2 in rotation, and the rotation
+    drift acting on the lever arm: s * odom_r^2 * L^2 with L the distance spanned). Pairs whose frames lie in
+    different runs cannot be tested (no odometry between them) and count as consistent."""
+    from scipy.stats import chi2
+
+    X = np.asarray(odometry, dtype=np.float64)
+    src = np.asarray(src, dtype=np.int64)
+    dst = np.asarray(dst, dtype=np.int64)
+    Z = np.asarray(relative, dtype=np.float64).reshape(-1, 4, 4)
+    k = len(src)
+    rot_only = np.zeros(k, dtype=bool) if rotation_only is None else np.asarray(rotation_only, dtype=bool)
+    runs = np.zeros(len(X), dtype=np.int64) if runs is None else np.asarray(runs)
+    W = X[src] @ Z @ _inv(X[dst])  # world-frame correction each closure implies
+    Wi = _inv(W)
+    pj = X[dst, :3, 3]
+    path = _path_length(X)
+    t_dims, r_dims = (2, 1) if dof == 3 else (3, 3)
+    limit_full = chi2.ppf(probability, t_dims + r_dims)
+    limit_rot = chi2.ppf(probability, r_dims)
+    out = np.zeros((k, k), dtype=bool)
+    for start in range(0, k, chunk):
+        a = np.arange(start, min(start + chunk, k))
+        # D = W_a^-1 W_b, then conjugated into frame j_a: the loop's error in a local frame
+        R = np.einsum("aij,bjk->abik", Wi[a, :3, :3], W[:, :3, :3])
+        t = np.einsum("aij,bj->abi", Wi[a, :3, :3], W[:, :3, 3]) + Wi[a, None, :3, 3]
+        p = pj[a][:, None, :]
+        err_world = np.einsum("abij,aj->abi", R, pj[a]) + t - p
+        Rj = X[dst[a], :3, :3]
+        err_t = np.einsum("aji,abj->abi", Rj, err_world)
+        err_r = _angle(R)
+        steps = (np.abs(src[a, None] - src[None, :]) + np.abs(dst[a, None] - dst[None, :])).astype(np.float64)
+        lever = np.maximum(np.abs(path[src[a], None] - path[None, src]), np.abs(path[dst[a], None] - path[None, dst]))
+        var_r = 2 * noise.closure_r ** 2 + steps * noise.odom_r ** 2
+        var_t = 2 * noise.closure_t ** 2 + steps * noise.odom_t ** 2 + steps * noise.odom_r ** 2 * lever ** 2
+        if dof == 3:
+            err_t = err_t[..., :2]
+        m_r = err_r ** 2 / var_r  # in 3D, angle^2 = the squared norm of the rotation vector
+        m_full = m_r + (err_t ** 2).sum(-1) / var_t
+        either_rot = rot_only[a, None] | rot_only[None, :]
+        passed = np.where(either_rot, m_r <= limit_rot, m_full <= limit_full)
+        crossed = (runs[src[a], None] != runs[None, src]) | (runs[dst[a], None] != runs[None, dst])
+        out[a] = passed | crossed
+    np.fill_diagonal(out, True)
+    return out & out.T
+
+
+def max_clique(adjacency: np.ndarray, seeds: int = 64) -> np.ndarray:
+    """(K,) bool: a large clique of the symmetric boolean adjacency (greedy from many seeds).
+
+    Exact maximum clique is NP-hard; PCM papers use heuristics for large sets too. From each of the
+    `seeds` highest-degree vertices, repeatedly add the candidate with the most neighbours among the
+    remaining candidates; keep the largest clique found."""
+    A = np.asarray(adjacency, dtype=bool)
+    k = len(A)
+    if k == 0:
+        return np.zeros(0, dtype=bool)
+    Af = A.astype(np.float32)
+    degree = A.sum(1)
+    best = np.zeros(k, dtype=bool)
+    for seed in np.argsort(-degree, kind="stable")[:seeds]:
+        if degree[seed] <= best.sum():
+            break  # no clique through this seed can be larger
+        clique = np.zeros(k, dtype=bool)
+        clique[seed] = True
+        cand = A[seed].copy()
+        cand[seed] = False
+        while cand.any():
+            inner = Af[cand] @ cand.astype(np.float32)  # neighbours among the candidates
+            pick = np.flatnonzero(cand)[int(np.argmax(inner))]
+            clique[pick] = True
+            cand &= A[pick]
+            cand[pick] = False
+        if clique.sum() > best.sum():
+            best = clique
+    return best
+
+
+# --------------------------------------------------------------------------------------------------
+# GTSAM pose graph with GNC
+
+
+def _gtsam_pose(T: np.ndarray, dof: int):
+    import gtsam
+
+    if dof == 3:
+        return gtsam.Pose2(float(T[0, 3]), float(T[1, 3]), float(math.atan2(T[1, 0], T[0, 0])))
+    return gtsam.Pose3(gtsam.Rot3(np.ascontiguousarray(T[:3, :3])), np.ascontiguousarray(T[:3, 3]))
+
+
+def _matrix(pose, dof: int) -> np.ndarray:
+    if dof == 3:
+        return se2(pose.x(), pose.y(), pose.theta())
+    return np.asarray(pose.matrix(), dtype=np.float64)
+
+
+def _sigmas(t: float, r: float, dof: int) -> np.ndarray:
+    return np.array([t, t, r]) if dof == 3 else np.array([r, r, r, t, t, t])  # Pose3 tangent: rotation first
+
+
+def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, noise: Noise, *,
+             dof: int = 3, rotation_only: np.ndarray | None = None, probability: float = 0.99,
+             runs: np.ndarray | None = None, robust: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(optimised poses (N,4,4), per-closure GNC weight (K,)) for odometry + closures.
+
+    Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers; the
+    closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
+    chi-square bound at `probability`. robust=False: plain Levenberg-Marquardt, every weight 1."""
+    import gtsam
+
+    X = np.asarray(odometry, dtype=np.float64)
+    n = len(X)
+    if dof == 3:
+        X = planarise(X)
+    src = np.asarray(src, dtype=np.int64)
+    dst = np.asarray(dst, dtype=np.int64)
+    Z = np.asarray(relative, dtype=np.float64).reshape(-1, 4, 4)
+    k = len(src)
+    rot_only = np.zeros(k, dtype=bool) if rotation_only is None else np.asarray(rotation_only, dtype=bool)
+    runs = np.zeros(n, dtype=np.int64) if runs is None else np.asarray(runs)
+    Between = gtsam.BetweenFactorPose2 if dof == 3 else gtsam.BetweenFactorPose3
+    Prior = gtsam.PriorFactorPose2 if dof == 3 else gtsam.PriorFactorPose3
+    diag = gtsam.noiseModel.Diagonal.Sigmas
+    graph = gtsam.NonlinearFactorGraph()
+    initial = gtsam.Values()
+    for i in range(n):
+        initial.insert(i, _gtsam_pose(X[i], dof))
+    known = []
+    first_prior = diag(_sigmas(1e-3, 1e-4, dof))
+    loose_prior = diag(_sigmas(1e4, 10.0, dof))  # later runs: placed by closures, not by the prior
+    for i in range(n):
+        if i == 0 or runs[i] != runs[i - 1]:
+            known.append(graph.size())
+            graph.add(Prior(i, _gtsam_pose(X[i], dof), first_prior if i == 0 else loose_prior))
+    odo_noise = diag(_sigmas(noise.odom_t, noise.odom_r, dof))
+    steps = _inv(X[:-1]) @ X[1:]
+    for i in range(n - 1):
+        if runs[i] == runs[i + 1]:
+            known.append(graph.size())
+            graph.add(Between(i, i + 1, _gtsam_pose(steps[i], dof), odo_noise))
+    full = diag(_sigmas(noise.closure_t, noise.closure_r, dof))
+    rot = diag(_sigmas(1e3, noise.closure_r, dof))  # translation unknown: effectively unconstrained
+    closure_index = []
+    for c in range(k):
+        measured = planarise(Z[c]) if dof == 3 else Z[c]
+        closure_index.append(graph.size())
+        graph.add(Between(int(src[c]), int(dst[c]), _gtsam_pose(measured, dof), rot if rot_only[c] else full))
+    if k == 0 or not robust:
+        result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+        weights = np.ones(k)
+    else:
+        params = gtsam.GncLMParams()
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setKnownInliers(known)
+        optimizer = gtsam.GncLMOptimizer(graph, initial, params)
+        optimizer.setInlierCostThresholdsAtProbability(probability)
+        result = optimizer.optimize()
+        weights = np.asarray(optimizer.getWeights(), dtype=np.float64)[closure_index]
+    poses = np.stack([_matrix(result.atPose2(i) if dof == 3 else result.atPose3(i), dof) for i in range(n)])
+    return poses, weights
+
+
+def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, *,
+                   noise: Noise = Noise(), dof: int = 3, method: str = "pcm+gnc",
+                   rotation_only: np.ndarray | None = None, probability: float = 0.99,
+                   runs: np.ndarray | None = None, min_clique: int = 2) -> ConsistencyResult:
+    """Which closures are consistent with the odometry and with each other, and the optimised poses.
+
+    method: "pcm+gnc" (PCM's largest consistent set, then GNC over it: a closure must pass both),
+    "gnc" (GNC over all closures), "pcm" (PCM only; poses optimised over the kept set without a robust
+    loss), "none" (every closure kept; plain least squares). A PCM set smaller than `min_clique` keeps
+    nothing: a lone closure cannot be checked against another."""
+    if method not in METHODS:
+        raise ValueError(f"method {method!r}: one of {', '.join(METHODS)}")
+    if dof not in (3, 6):
+        raise ValueError("dof must be 3 (planar, Pose2) or 6 (Pose3)")
+    X = np.asarray(odometry, dtype=np.float64)
+    src = np.asarray(src, dtype=np.int64)
+    dst = np.asarray(dst, dtype=np.int64)
+    Z = np.asarray(relative, dtype=np.float64).reshape(-1, 4, 4)
+    k = len(src)
+    if dof == 3:
+        X, Z = planarise(X), planarise(Z)
+    rot_only = np.zeros(k, dtype=bool) if rotation_only is None else np.asarray(rotation_only, dtype=bool)
+    seconds = {}
+    kept = np.ones(k, dtype=bool)
+    if method in ("pcm+gnc", "pcm") and k:
+        t0 = time.perf_counter()
+        adjacency = pairwise_consistency(X, src, dst, Z, noise, dof=dof, rotation_only=rot_only,
+                                         probability=probability, runs=runs)
+        kept = max_clique(adjacency)
+        if kept.sum() < min_clique:
+            kept[:] = False
+        seconds["pcm"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sel = np.flatnonzero(kept)
+    poses, w = optimise(X, src[sel], dst[sel], Z[sel], noise, dof=dof, rotation_only=rot_only[sel],
+                        probability=probability, runs=runs, robust=method in ("pcm+gnc", "gnc"))
+    seconds["optimise"] = time.perf_counter() - t0
+    weight = np.full(k, np.nan)
+    weight[sel] = w
+    consistent = kept.copy()
+    consistent[sel] = w > 0.5
+    return ConsistencyResult(consistent=consistent, poses=poses, pcm_kept=kept, gnc_weight=weight,
+                             seconds=seconds)
+
+
+# --------------------------------------------------------------------------------------------------
+# evaluation helper
+
+
+def ate_rigid(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """Absolute trajectory error: RMSE of positions after the best rigid alignment (rotation +
+    translation, no scale; Umeyama / Horn) of `estimate` onto `truth`."""
+    P = np.asarray(estimate, dtype=np.float64)[:, :3, 3]
+    Q = np.asarray(truth, dtype=np.float64)[:, :3, 3]
+    mp, mq = P.mean(0), Q.mean(0)
+    H = (P - mp).T @ (Q - mq)
+    U, _, Vt = np.linalg.svd(H)
+    S = np.eye(3)
+    S[2, 2] = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ S @ U.T
+    aligned = (P - mp) @ R.T + mq
+    return float(np.sqrt(((aligned - Q) ** 2).sum(1).mean()))

@@ -1,0 +1,160 @@
+"""Odometry chaining, PCM and the GNC pose graph (stages/geometry/posegraph.py) on small synthetic loops."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("gtsam")
+
+from stages.geometry.posegraph import (Noise, ate_rigid, chain_odometry, check_closures, max_clique,  # noqa: E402
+                                       pairwise_consistency, planarise, relative_to_first, se2)
+
+
+def _inv(T):
+    return np.linalg.inv(T)
+
+
+def loop(n=300, laps=3, radius=10.0):
+    """A robot driving `laps` circles: revisits every n / laps frames."""
+    per = n // laps
+    return np.stack([se2(radius * math.cos(2 * math.pi * i / per), radius * math.sin(2 * math.pi * i / per),
+                         2 * math.pi * i / per + math.pi / 2) for i in range(n)])
+
+
+def drift(gt, rng, bias=0.004, sigma_t=0.02, sigma_r=0.004):
+    steps = _inv(gt[:-1]) @ gt[1:]
+    out = [gt[0]]
+    for s in steps:
+        out.append(out[-1] @ s @ se2(rng.normal(0, sigma_t), rng.normal(0, sigma_t), bias + rng.normal(0, sigma_r)))
+    return np.stack(out)
+
+
+def closures(gt, rng, per=100, every=6, false_alone=8, streak=5):
+    """True revisits (noisy true relative pose), isolated false ones, and one streak of false closures that
+    agree with each other (one shared wrong world offset), like two look-alike corridors."""
+    n = len(gt)
+    src, dst, rel, good = [], [], [], []
+    for i in range(0, n - per, every):
+        src.append(i), dst.append(i + per), good.append(True)
+        rel.append(_inv(gt[i]) @ gt[i + per] @ se2(rng.normal(0, .05), rng.normal(0, .05), rng.normal(0, .01)))
+    for _ in range(false_alone):
+        i = int(rng.integers(0, n - 150))
+        j = i + int(rng.integers(60, 140))
+        src.append(i), dst.append(j), good.append(False)
+        rel.append(se2(rng.normal(0, 0.3), rng.normal(0, 0.3), rng.normal(0, 0.1)))  # "same place", wrongly
+    i, j = 20, 160  # 50 frames off a revisit: the circle's far side, ~20 m apart
+    W = gt[i] @ se2(0.2, -0.1, 0.05) @ _inv(gt[j])
+    for m in range(streak):
+        src.append(i + m), dst.append(j + m), good.append(False)
+        rel.append(_inv(gt[i + m]) @ W @ gt[j + m])
+    return np.array(src), np.array(dst), np.stack(rel), np.array(good)
+
+
+def test_chain_odometry_uses_next_nearest_edge_when_one_fails():
+    gt = relative_to_first(loop(40, laps=1))
+    src, dst, rel, ok = [], [], [], []
+    for i in range(39):
+        for gap in (1, 2):
+            if i + gap < 40:
+                src.append(i), dst.append(i + gap), rel.append(_inv(gt[i]) @ gt[i + gap])
+                ok.append(not (gap == 1 and i == 10))  # 10 -> 11 failed: 9 -> 11 stands in
+    # one edge given the other way round (dst < src) with the inverse pose
+    src[0], dst[0], rel[0] = dst[0], src[0], _inv(rel[0])
+    poses, gap = chain_odometry(40, np.array(src), np.array(dst), np.stack(rel), np.array(ok))
+    np.testing.assert_allclose(poses, gt, atol=1e-9)
+    assert not gap.any()
+
+
+def test_chain_odometry_flags_frames_without_edges_and_restarts_runs():
+    gt = relative_to_first(loop(20, laps=1))
+    src = np.array([i for i in range(19) if i != 5])
+    rel = np.stack([_inv(gt[i]) @ gt[i + 1] for i in src])
+    runs = np.array([0] * 12 + [1] * 8)
+    poses, gap = chain_odometry(20, src, src + 1, rel, runs=runs)
+    assert gap.tolist() == [i == 6 for i in range(20)]  # 5 -> 6 missing; 12 starts a run, not a gap
+    np.testing.assert_allclose(poses[6], poses[5])
+    np.testing.assert_allclose(poses[12], poses[11])  # a new run starts where the last one ended
+    np.testing.assert_allclose(_inv(poses[12]) @ poses[19], _inv(gt[12]) @ gt[19], atol=1e-9)
+
+
+@pytest.mark.parametrize("method", ["gnc", "pcm+gnc"])
+def test_planar_check_rejects_false_closures_and_fixes_drift(method):
+    rng = np.random.default_rng(1)
+    gt = relative_to_first(loop())
+    odo = relative_to_first(drift(gt, rng))
+    src, dst, rel, good = closures(gt, rng)
+    res = check_closures(odo, src, dst, rel, method=method)
+    assert res.consistent[good].mean() >= 0.95
+    assert not res.consistent[~good].any()
+    assert ate_rigid(res.poses, gt) < ate_rigid(odo, gt) / 3
+    plain = check_closures(odo, src, dst, rel, method="none")  # the same graph without the check
+    assert plain.consistent.all() and ate_rigid(plain.poses, gt) > 3 * ate_rigid(res.poses, gt)
+
+
+def test_pose3_check_on_a_climbing_loop():
+    rng = np.random.default_rng(2)
+    flat = loop(240, laps=3)
+    gt = flat.copy()
+    gt[:, 2, 3] = np.linspace(0, 3, len(gt))  # a ramp: z changes, the 6-DoF graph must keep it
+    odo = gt[:1].copy()
+    for s in _inv(gt[:-1]) @ gt[1:]:
+        d = se2(rng.normal(0, .02), rng.normal(0, .02), 0.004 + rng.normal(0, .004))
+        d[2, 3] = rng.normal(0, 0.01)
+        odo = np.concatenate([odo, (odo[-1] @ s @ d)[None]])
+    gt, odo = relative_to_first(gt), relative_to_first(odo)
+    src, dst, rel, good = closures(gt, rng, per=80, every=5)
+    res = check_closures(odo, src, dst, rel, dof=6, method="gnc")
+    assert res.consistent[good].mean() >= 0.95 and not res.consistent[~good].any()
+    assert ate_rigid(res.poses, gt) < ate_rigid(odo, gt) / 3
+    assert abs(res.poses[-1, 2, 3] - gt[-1, 2, 3]) < 0.5
+
+
+def test_rotation_only_closures_judge_the_heading_alone():
+    rng = np.random.default_rng(3)
+    gt = relative_to_first(loop(200, laps=2))
+    odo = relative_to_first(drift(gt, rng, bias=0.002))
+    src = np.arange(0, 90, 6)
+    dst = src + 100
+    rel = _inv(gt[src]) @ gt[dst]
+    rel[:, :3, 3] = 0  # panoramas: no metric translation
+    wrong = rel.copy()
+    wrong[:3] = wrong[:3] @ se2(0, 0, 1.5)[None]  # three with a heading 86 degrees off
+    res = check_closures(odo, src, dst, wrong, method="gnc", rotation_only=np.ones(len(src), bool))
+    assert res.consistent.tolist() == [False] * 3 + [True] * (len(src) - 3)
+
+
+def test_pcm_pairs_and_clique():
+    rng = np.random.default_rng(4)
+    gt = relative_to_first(loop())
+    odo = relative_to_first(drift(gt, rng, bias=0.0))
+    src, dst, rel, good = closures(gt, rng, streak=0)
+    A = pairwise_consistency(planarise(odo), src, dst, planarise(rel), Noise())
+    assert (A == A.T).all() and A.diagonal().all()
+    assert A[np.ix_(good, good)].mean() > 0.95
+    assert A[np.ix_(good, ~good)].mean() < 0.25  # a far-off pair tolerates more drift; the clique decides
+    kept = max_clique(A)
+    assert (kept == good).mean() > 0.95 and not (kept & ~good).any()
+    planted = np.zeros((30, 30), bool)
+    planted[:12, :12] = True
+    planted[np.arange(30), np.arange(30)] = True
+    planted[20, 21] = planted[21, 20] = True
+    assert max_clique(planted).tolist() == [True] * 12 + [False] * 18
+
+
+def test_ate_is_blind_to_a_rigid_motion_and_sees_a_deformation():
+    gt = loop(100, laps=1)
+    moved = se2(5, -3, 1.0)[None] @ gt
+    assert ate_rigid(moved, gt) < 1e-9
+    bent = gt.copy()
+    bent[50:, 0, 3] += 1.0
+    assert 0.3 < ate_rigid(bent, gt) < 0.6
+
+
+def test_check_closures_refuses_unknown_method_and_dof():
+    gt = loop(10, laps=1)
+    with pytest.raises(ValueError, match="method"):
+        check_closures(gt, [0], [5], gt[:1], method="magic")
+    with pytest.raises(ValueError, match="dof"):
+        check_closures(gt, [0], [5], gt[:1], dof=4)
