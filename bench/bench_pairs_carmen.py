@@ -1,0 +1,407 @@
+"""Verification of real 2D laser revisit pairs (CARMEN logs): how well does a pair check tell true from false?
+
+For each log in ../shared/data/carmen/ (read in place): seeded pair sets from the corrected poses.
+  true  = at most 1 m apart and more than 50 frames apart,
+  false = at least 5 m apart,
+both drawn evenly over heading-difference bins of 0-180 degrees (issue 14). Each pair is scored by a check;
+per log: ROC AUC of the score, share of true / false pairs accepted at the check's default threshold, share
+of accepted true pairs whose relative pose is within 0.3 m and 3 degrees of the ground truth, share
+unscorable (the check could not score the pair), pairs/s of the pair checks (per-frame preparation, which
+the pipeline does once per frame at ingest / calibrate, is timed apart as prep_s).
+
+Checks:
+  icp       today's check as verify runs it: ingest's verification cloud (verify_voxel 0.75 m, normals),
+            Scan Context yaw seeds, stages icp register_prepared, and verify's accept rule with eps_i = mean
+            fitness of the frame against its temporal neighbours (calibrate), eps_pair = max.
+  icp_fine  the same with the voxel, normal radius, min points and correspondence distance derived from
+            the data (stages.geometry.sensor_settings).
+  correlative  the global correlative scan matcher against the candidate's local submap
+            (stages.geometry.correlative / submaps), thresholds from an empirical null.
+
+  .venv/bin/python bench/bench_pairs_carmen.py [--checks icp,correlative] [--logs fhw,aces] [--workers 2]
+Writes bench/results/pairs_carmen.json (rows of other checks already there are kept).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+DATA = ROOT.parent / "shared" / "data" / "carmen"
+LOGS = ("fhw", "aces", "csail", "freiburg-campus")
+OUT = ROOT / "bench" / "results" / "pairs_carmen.json"
+TRUE_MAX_M, FALSE_MIN_M, MIN_GAP_FRAMES = 1.0, 5.0, 50
+HEADING_BINS = 6  # 0-30, ..., 150-180 degrees
+PAIRS_PER_SET = 400
+POSE_OK_M, POSE_OK_DEG = 0.3, 3.0
+SEED = 14
+
+
+def parse_log(path: Path):
+    try:
+        from stages.io.carmen import _parse_carmen_log
+    except ImportError:  # before the reorganisation (issue 12)
+        from stages.readers import _parse_carmen_log
+    scans = _parse_carmen_log(path)
+    return [s[0] for s in scans], np.stack([s[1] for s in scans])
+
+
+def _yaw(poses: np.ndarray) -> np.ndarray:
+    return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
+
+
+def _stratified(pool: np.ndarray, heading_deg: np.ndarray, count: int, rng) -> np.ndarray:
+    """Up to `count` rows of pool, as evenly over the heading bins as the pool allows."""
+    bins = np.minimum((heading_deg / (180.0 / HEADING_BINS)).astype(int), HEADING_BINS - 1)
+    members = [rng.permutation(np.flatnonzero(bins == b)) for b in range(HEADING_BINS)]
+    chosen, quota = [], count
+    while quota > 0 and any(len(m) for m in members):
+        open_bins = [b for b in range(HEADING_BINS) if len(members[b])]
+        share = max(1, quota // len(open_bins))
+        for b in open_bins:
+            take, members[b] = members[b][:share], members[b][share:]
+            chosen.extend(take.tolist())
+            quota -= len(take)
+            if quota <= 0:
+                break
+    return pool[np.sort(np.asarray(chosen[:count], dtype=np.int64))]
+
+
+def make_pairs(poses: np.ndarray, seed: int = SEED, count: int = PAIRS_PER_SET) -> tuple[np.ndarray, np.ndarray]:
+    """(pairs (P, 2) with a < b, label (P,) bool true revisit) from ground-truth poses, seeded."""
+    rng = np.random.default_rng(seed)
+    xy, yaw = poses[:, :2, 3], _yaw(poses)
+    n = len(poses)
+    a, b = np.triu_indices(n, k=1)
+    dist = np.linalg.norm(xy[a] - xy[b], axis=1)
+    heading = np.degrees(np.abs(np.arctan2(np.sin(yaw[b] - yaw[a]), np.cos(yaw[b] - yaw[a]))))
+    pool_t = np.flatnonzero((dist <= TRUE_MAX_M) & (b - a > MIN_GAP_FRAMES))
+    pool_f = np.flatnonzero(dist >= FALSE_MIN_M)
+    t = _stratified(pool_t, heading[pool_t], count, rng)
+    f = _stratified(pool_f, heading[pool_f], count, rng)
+    pairs = np.concatenate([np.stack([a[t], b[t]], 1), np.stack([a[f], b[f]], 1)])
+    return pairs, np.r_[np.ones(len(t), bool), np.zeros(len(f), bool)]
+
+
+def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
+    """Mann-Whitney AUC with ties counted half."""
+    from scipy.stats import rankdata
+
+    score = np.asarray(score, dtype=np.float64)
+    pos, neg = int(label.sum()), int((~label).sum())
+    if pos == 0 or neg == 0:
+        return float("nan")
+    ranks = rankdata(score)
+    return float((ranks[label].sum() - pos * (pos + 1) / 2) / (pos * neg))
+
+
+def pose_errors(poses: np.ndarray, pairs: np.ndarray, transforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (m) and heading (deg) error of transforms mapping b's points into a's frame."""
+    gt = np.linalg.inv(poses[pairs[:, 0]]) @ poses[pairs[:, 1]]
+    delta = np.linalg.inv(gt) @ transforms
+    return (np.linalg.norm(delta[:, :2, 3], axis=1),
+            np.degrees(np.abs(np.arctan2(delta[:, 1, 0], delta[:, 0, 0]))))
+
+
+# --------------------------------------------------------------------------------------------------
+# checks: prepare(points, poses) -> state (per-frame work); score(state, pairs) -> dict of arrays
+
+
+def _icp_defaults():
+    from schemas.config import IngestConfig, VerifyConfig
+
+    return IngestConfig().model_dump(), VerifyConfig().model_dump()
+
+
+def _icp_prepare(points, settings: dict) -> dict:
+    from stages.geometry.scancontext import scan_context
+    try:
+        from stages.io.frames import _xyz, verification_cloud_of_finite
+    except ImportError:
+        from stages.frames import _xyz, verification_cloud_of_finite
+    clouds, scs = [], []
+    for raw in points:
+        pts = _xyz(raw)
+        clouds.append(verification_cloud_of_finite(pts, np.linalg.norm(pts, axis=1), settings["verify_voxel"],
+                                                   settings["max_range"], settings["normal_radius"],
+                                                   settings["normal_max_nn"]))
+        scs.append(scan_context(raw, settings["sc_rings"], settings["sc_sectors"], settings["max_range"]))
+    return {"clouds": clouds, "sc": scs, "settings": settings}
+
+
+def _icp_chunk(args) -> list[dict]:
+    state, pairs = args
+    try:
+        from stages.geometry.icp import PreparedCloud, register_prepared, yaw_seeds_from_scan_context
+    except ImportError:
+        from stages.icp import PreparedCloud, register_prepared, yaw_seeds_from_scan_context
+    import open3d as o3d
+
+    o3d.utility.set_max_threads(1)
+    s = state["settings"]
+    prepared = {}
+
+    def cloud(i):
+        if i not in prepared:
+            prepared[i] = PreparedCloud(*state["clouds"][i])
+        return prepared[i]
+
+    out = []
+    for a, b in pairs:
+        a, b = int(a), int(b)
+        seeds = yaw_seeds_from_scan_context(state["sc"][b], state["sc"][a], extra=1)
+        res = register_prepared(cloud(b), cloud(a), seeds, max_correspondence=s["max_correspondence"],
+                                iterations=s["icp_iterations"], min_points=s["min_points"])
+        out.append(res)
+    return out
+
+
+_STATE = None  # set before the worker pool forks, so the (large) per-frame state is not pickled per task
+
+
+def _with_state(args):
+    fn, chunk = args
+    return fn((_STATE, chunk))
+
+
+def _run_chunks(fn, state, pairs: np.ndarray, workers: int) -> list:
+    global _STATE
+    chunks = [pairs[k:k + 64] for k in range(0, len(pairs), 64)]
+    if workers <= 1:
+        results = [fn((state, c)) for c in chunks]
+    else:
+        _STATE = state
+        try:
+            with get_context("fork").Pool(workers) as pool:
+                results = pool.map(_with_state, [(fn, c) for c in chunks])
+        finally:
+            _STATE = None
+    return [r for chunk in results for r in chunk]
+
+
+def check_icp(points, poses, pairs, workers: int, derived: bool = False) -> dict:
+    """Today's verify on these pairs (calibrate's eps from the temporal neighbours included)."""
+    ingest, verify = _icp_defaults()
+    settings = {**ingest, **verify}
+    if derived:
+        from stages.geometry.sensor_settings import derive_settings, measure_scans
+
+        derived_values = derive_settings(measure_scans(points))
+        settings.update(verify_voxel=derived_values["voxel"], normal_radius=derived_values["normal_radius"],
+                        min_points=derived_values["min_points"],
+                        max_correspondence=derived_values["max_correspondence"])
+    t0 = time.perf_counter()
+    state = _icp_prepare(points, settings)
+    # calibrate: eps_i = mean fitness of ok checks of i against j with 0 < |i - j| <= window
+    window = 5
+    frames = np.unique(pairs)
+    temporal = {(min(i, j), max(i, j)) for i in frames.tolist() for j in range(i - window, i + window + 1)
+                if j != i and 0 <= j < len(points)}
+    temporal = np.array(sorted(temporal), dtype=np.int64)
+    tres = _run_chunks(_icp_chunk, state, temporal, workers)
+    prep_s = time.perf_counter() - t0
+    sums, counts = np.zeros(len(points)), np.zeros(len(points))
+    for (i, j), r in zip(temporal, tres):
+        if r["ok"]:
+            for k in (i, j):
+                sums[k] += r["fitness"]
+                counts[k] += 1
+    eps = np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+    t0 = time.perf_counter()
+    res = _run_chunks(_icp_chunk, state, pairs, workers)
+    check_s = time.perf_counter() - t0
+    ok = np.array([r["ok"] for r in res])
+    score = np.array([r["fitness"] if r["ok"] else 0.0 for r in res])
+    rmse = np.array([r["rmse"] if r["ok"] else 0.0 for r in res])
+    transforms = np.stack([np.asarray(r["transform"], dtype=np.float64) for r in res])
+    translation = np.linalg.norm(transforms[:, :3, 3], axis=1)
+    eps_pair = np.nan_to_num(np.maximum(eps[pairs[:, 0]], eps[pairs[:, 1]]), nan=np.inf)
+    threshold = np.maximum(eps_pair, settings["min_fitness"])
+    accepted = ok & (score >= threshold) & (rmse <= settings["max_rmse"]) & (translation <= settings["max_translation"])
+    reasons = {}
+    for r in res:
+        if not r["ok"]:
+            key = r["reason"].split(" (")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+    return {"score": score, "ok": ok, "accepted": accepted, "transform": transforms, "prep_s": prep_s,
+            "check_s": check_s, "reasons": reasons,
+            "settings": {k: settings[k] for k in ("verify_voxel", "normal_radius", "min_points",
+                                                   "max_correspondence", "min_fitness")}}
+
+
+def _corr_prepare(points, link_min: float, radius: float, max_frames: int, params: dict | None = None) -> dict:
+    """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields."""
+    from stages.geometry import correlative as co
+    from stages.geometry.sensor_settings import derive_settings, measure_scans
+    from stages.geometry.submaps import build_submap, voxelise_xy
+
+    derived = derive_settings(measure_scans(points), points)
+    p = co.params_from_settings(derived, **(params or {}))
+    scans = [voxelise_xy(np.asarray(s, dtype=np.float64)[:, :2], derived["voxel"]) for s in points]
+    queries = [co.prepare_query(s, p) for s in scans]
+    links, link_ok, link_score = np.tile(np.eye(3), (len(scans) - 1, 1, 1)), np.zeros(len(scans) - 1, bool), []
+    for k in range(len(scans) - 1):  # the temporal registrations calibrate computes: k+1 into k
+        m = co.match(queries[k + 1], co.likelihood_field(scans[k], p), p)
+        links[k], link_ok[k] = m["pose"], m["ok"] and m["score"] >= link_min
+        link_score.append(m["score"])
+    return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
+            "radius": radius, "max_frames": max_frames, "fields": {}, "link_score": np.array(link_score)}
+
+
+def _corr_field(state, i: int):
+    from stages.geometry import correlative as co
+    from stages.geometry.submaps import build_submap
+
+    if i not in state["fields"]:
+        pts, _ = build_submap(i, state["scans"], state["links"], state["link_ok"], radius=state["radius"],
+                              max_frames=state["max_frames"], voxel=state["derived"]["voxel"])
+        state["fields"][i] = co.likelihood_field(pts, state["p"])
+    return state["fields"][i]
+
+
+def _corr_query(state, i: int):
+    from stages.geometry import correlative as co
+    from stages.geometry.submaps import build_submap
+
+    if state["query"] == "scan":
+        return state["queries"][i]
+    key = ("q", i)
+    if key not in state["fields"]:
+        pts, _ = build_submap(i, state["scans"], state["links"], state["link_ok"], radius=state["radius"],
+                              max_frames=state["max_frames"], voxel=state["derived"]["voxel"])
+        state["fields"][key] = co.prepare_query(pts, state["p"])
+    return state["fields"][key]
+
+
+def _corr_chunk(args) -> list[dict]:
+    """Pairs (a, b): b's scan searched against a's submap (mirror: b's scan mirrored, the null)."""
+    from stages.geometry import correlative as co
+
+    state, chunk = args
+    pairs, mirror = chunk[:, :2], bool(chunk[0, 2]) if len(chunk) else False
+    out = []
+    for a, b in pairs.tolist():
+        query = _corr_query(state, b)
+        if mirror:
+            query = co.prepare_query(co.mirrored(query.points), state["p"])
+        res = co.match(query, _corr_field(state, a), state["p"])
+        res["transform"] = co.to_4x4(res["pose"])
+        out.append(res)
+    return out
+
+
+def check_correlative(points, poses, pairs, workers: int, null: str = "mirror", false_accept_rate: float = 0.01,
+                      link_min: float = 0.5, radius: float = 3.0, max_frames: int = 4, null_pairs: int = 300,
+                      score_key: str = "score", query: str = "scan", params: dict | None = None) -> dict:
+    t0 = time.perf_counter()
+    state = _corr_prepare(points, link_min, radius, max_frames, params)
+    state["query"] = query
+    for i in np.unique(pairs[:, 0]).tolist():  # submap fields of the candidates (cached per frame, as calibrate would)
+        _corr_field(state, i)
+    prep_s = time.perf_counter() - t0
+    flagged = np.concatenate([pairs, np.zeros((len(pairs), 1), np.int64)], axis=1)
+    t0 = time.perf_counter()
+    res = _run_chunks(_corr_chunk, state, flagged, workers)
+    check_s = time.perf_counter() - t0
+    rng = np.random.default_rng(SEED + 1)
+    n = len(points)
+    if null == "mirror":  # the candidates themselves, the query mirrored: no rigid motion explains them
+        sample = pairs[rng.choice(len(pairs), min(null_pairs, len(pairs)), replace=False)]
+        null_in = np.concatenate([sample, np.ones((len(sample), 1), np.int64)], axis=1)
+    else:  # "far": random pairs more than 50 frames apart (may hold true revisits)
+        a = rng.integers(0, n, 4 * null_pairs)
+        b = rng.integers(0, n, 4 * null_pairs)
+        keep = np.abs(a - b) > MIN_GAP_FRAMES
+        sample = np.sort(np.stack([a[keep], b[keep]], 1), axis=1)[:null_pairs]
+        for i in np.unique(sample[:, 0]).tolist():
+            _corr_field(state, i)
+        null_in = np.concatenate([sample, np.zeros((len(sample), 1), np.int64)], axis=1)
+    null_res = _run_chunks(_corr_chunk, state, null_in, workers)
+    null_scores = np.array([r[score_key] if r["ok"] else 0.0 for r in null_res])
+    threshold = float(np.quantile(null_scores, 1.0 - false_accept_rate)) if len(null_scores) else float("inf")
+    ok = np.array([r["ok"] for r in res])
+    score = np.array([r[score_key] if r["ok"] else 0.0 for r in res])
+    accepted = ok & (score > threshold)
+    reasons = {}
+    for r in res:
+        if not r["ok"]:
+            key = r["reason"].split(" (")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+    return {"score": score, "ok": ok, "accepted": accepted, "transform": np.stack([r["transform"] for r in res]),
+            "prep_s": prep_s, "check_s": check_s, "reasons": reasons, "null": null,
+            "threshold": round(threshold, 4),
+            "null_quantiles": np.round(np.quantile(null_scores, [0.5, 0.9, 0.99, 1.0]), 4).tolist(),
+            "links_ok": round(float(state["link_ok"].mean()), 4),
+            "settings": {**state["derived"], "radius": radius, "max_frames": max_frames, "link_min": link_min,
+                         "false_accept_rate": false_accept_rate, "score": score_key, "query": query,
+                         "window": state["p"].window, "angle_step_deg": state["p"].angle_step_deg}}
+
+
+CHECKS = {"icp": check_icp, "icp_fine": lambda *a, **k: check_icp(*a, derived=True, **k),
+          "correlative": check_correlative}
+
+
+def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict:
+    pairs, label = make_pairs(poses)
+    res = CHECKS[name](points, poses, pairs, workers, **kwargs)
+    t_err, r_err = pose_errors(poses, pairs, res["transform"])
+    acc_true = res["accepted"] & label
+    pose_ok = (t_err <= POSE_OK_M) & (r_err <= POSE_OK_DEG)
+    row = {
+        "log": log, "check": name, "frames": len(points), "true_pairs": int(label.sum()),
+        "false_pairs": int((~label).sum()), "roc_auc": round(roc_auc(res["score"], label), 4),
+        "true_accepted": round(float(res["accepted"][label].mean()), 4),
+        "false_accepted": round(float(res["accepted"][~label].mean()), 4),
+        "accepted_true_pose_ok": (round(float(pose_ok[acc_true].mean()), 4) if acc_true.any() else None),
+        "true_pose_ok_all": round(float(pose_ok[label].mean()), 4),
+        "unscorable": round(float((~res["ok"]).mean()), 4),
+        "pairs_per_s": round(len(pairs) / res["check_s"], 1), "prep_s": round(res["prep_s"], 2),
+        "workers": workers, "unscorable_reasons": res.get("reasons", {}), "settings": res.get("settings", {}),
+    }
+    for key in ("null", "threshold", "null_quantiles", "links_ok"):
+        if key in res:
+            row[key] = res[key]
+    return row
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checks", default="icp,correlative")
+    parser.add_argument("--logs", default=",".join(LOGS))
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--null", default="mirror", help="correlative: empirical null (mirror | shuffle)")
+    parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
+    args = parser.parse_args(argv)
+    if not DATA.is_dir():
+        print(f"no CARMEN logs at {DATA}; nothing to do")
+        return
+    from bench.common import machine
+
+    previous = json.loads(OUT.read_text()) if OUT.is_file() else {"rows": []}
+    rows = previous["rows"]
+    for log in args.logs.split(","):
+        points, poses = parse_log(DATA / f"{log}-corrected.log.gz")
+        for name in args.checks.split(","):
+            kwargs = {"null": args.null} if name == "correlative" else {}
+            row = evaluate(name, log, points, poses, args.workers, **kwargs)
+            row["check"] = name + args.tag
+            rows = [r for r in rows if not (r["log"] == log and r["check"] == row["check"])] + [row]
+            print(json.dumps({k: v for k, v in row.items() if k not in ("settings",)}), flush=True)
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps({"machine": machine(), "rows": rows,
+                               "command": "bench/bench_pairs_carmen.py " + " ".join(argv or sys.argv[1:])},
+                              indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

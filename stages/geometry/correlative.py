@@ -1,0 +1,245 @@
+"""Global correlative scan matching for 2D laser: a scan against a likelihood field of a (sub)map.
+
+Olson, "Real-Time Correlative Scan Matching" (ICRA 2009); the multi-resolution branch-and-bound of
+Cartographer (Hess et al., ICRA 2016). The candidate's points are rasterised; a distance transform
+(cv2.distanceTransform) gives each cell the likelihood exp(-d^2 / 2 sigma^2) of a return there. The query
+scan is searched over the full 360 degrees and a translation window: every rotation is scored at the
+coarsest level of a max-pooled pyramid (level h = max of the field over 2^h x 2^h cells, an upper bound of
+every translation in the block), the best `beam` candidates are split into their four children level by
+level, and the best few at full resolution are refined by point-to-line ICP. Score = share of the query's
+points within `inlier_distance` of the map after refinement (mean likelihood is returned too).
+
+Vectorised: one numpy gather per level over all (rotation, translation, point) triples; no per-point loops.
+Poses are 3x3 SE(2) matrices mapping query points into the map's frame.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    resolution: float  # metres per cell of the finest level
+    sigma: float  # metres; likelihood field width
+    reach: float  # metres; query points farther from the sensor are not used
+    inlier_distance: float  # metres; the score counts query points this close to the map
+    window: float = 2.5  # metres; translations searched: [-window, window]^2
+    angle_step_deg: float = 1.0
+    levels: int = 3  # pyramid levels above the finest (top block = 2^levels cells)
+    beam: int = 384  # candidates kept per level
+    coarse_points: int = 72  # query points used by the search (even stride); all are used to score
+    refine: int = 8  # best search results rescored with all points; the best of them is refined by ICP
+    icp_iterations: int = 8
+    min_points: int = 10
+
+    @property
+    def half_extent(self) -> float:
+        """Half the side of every field grid (all fields of one sequence share the grid)."""
+        return self.reach + self.window + (2 ** self.levels + 2) * self.resolution
+
+    @property
+    def cells(self) -> int:
+        return int(math.ceil(2 * self.half_extent / self.resolution))
+
+    @property
+    def thetas(self) -> np.ndarray:
+        count = int(round(360.0 / self.angle_step_deg))
+        return np.arange(count) * (2 * math.pi / count) - math.pi
+
+
+def params_from_settings(derived: dict, **overrides) -> MatchParams:
+    """MatchParams from sensor_settings.derive_settings of a planar sequence."""
+    base = {"resolution": derived["grid_resolution"], "sigma": derived["likelihood_sigma"],
+            "reach": derived["reach"], "inlier_distance": 2.0 * derived["voxel"],
+            "min_points": derived["min_points"]}
+    base.update(overrides)
+    return MatchParams(**base)
+
+
+def _planar_normals(xy: np.ndarray, k: int = 7) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(xy))
+    if k < 2:
+        return np.tile([1.0, 0.0], (len(xy), 1))
+    _, idx = cKDTree(xy).query(xy, k=k)
+    local = xy[idx.reshape(len(xy), k)]
+    local = local - local.mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    return vectors[:, :, 0]
+
+
+@dataclass
+class Field:
+    """Likelihood pyramid of one map (levels[h] is max-pooled over 2^h cells), its points and KD-tree."""
+    levels: list
+    points: np.ndarray
+    normals: np.ndarray
+    tree: object = field(repr=False)
+
+    @property
+    def size(self) -> int:
+        return len(self.points)
+
+
+def likelihood_field(points_xy: np.ndarray, p: MatchParams) -> Field:
+    import cv2
+    from scipy.spatial import cKDTree
+
+    n, extent = p.cells, p.half_extent
+    pts = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(axis=1) & (np.abs(pts) < extent).all(axis=1)]
+    free = np.full((n, n), 255, dtype=np.uint8)
+    cells = np.floor((pts + extent) / p.resolution).astype(np.int64)
+    cells = cells[((cells >= 0) & (cells < n)).all(axis=1)]
+    free[cells[:, 1], cells[:, 0]] = 0  # row = y, column = x
+    if len(cells):
+        dist = cv2.distanceTransform(free, cv2.DIST_L2, 5) * p.resolution
+        lik = np.exp(-0.5 * (dist / p.sigma) ** 2).astype(np.float32)
+    else:
+        lik = np.zeros((n, n), dtype=np.float32)
+    levels = [lik]
+    for h in range(1, p.levels + 1):
+        size = 2 ** h  # block [y, y + size) x [x, x + size): anchor at the kernel's top-left
+        levels.append(cv2.dilate(lik, np.ones((size, size), np.uint8), anchor=(0, 0),
+                                 borderType=cv2.BORDER_CONSTANT, borderValue=0))
+    normals = _planar_normals(pts) if len(pts) else np.zeros((0, 2))
+    return Field(levels=levels, points=pts, normals=normals, tree=cKDTree(pts) if len(pts) else None)
+
+
+@dataclass
+class Query:
+    """A scan prepared for the search: its points within reach and, for every rotation, the flat cell index
+    of each search point at translation (-window, -window)."""
+    points: np.ndarray
+    base: np.ndarray  # (rotations, coarse_points) int64
+
+
+def prepare_query(points_xy: np.ndarray, p: MatchParams) -> Query:
+    pts = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    pts = pts[np.linalg.norm(pts, axis=1) <= p.reach]
+    coarse = pts[:: max(1, math.ceil(len(pts) / p.coarse_points))]
+    th = p.thetas
+    c, s = np.cos(th)[:, None], np.sin(th)[:, None]
+    rx = c * coarse[None, :, 0] - s * coarse[None, :, 1]
+    ry = s * coarse[None, :, 0] + c * coarse[None, :, 1]
+    shift = p.half_extent - p.window
+    cx = np.floor((rx + shift) / p.resolution).astype(np.int64)
+    cy = np.floor((ry + shift) / p.resolution).astype(np.int64)
+    return Query(points=pts, base=cy * p.cells + cx)
+
+
+def _search(query: Query, fld: Field, p: MatchParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(rotation index, tx, ty cells, level-0 score) of the best candidates, best first."""
+    n, top = p.cells, 2 ** p.levels
+    last = int(round(2 * p.window / p.resolution))  # translation cells 0..last
+    steps = np.arange(0, last + 1, top)
+    ty, tx = (a.ravel() for a in np.meshgrid(steps, steps, indexing="ij"))
+    rotations = len(query.base)
+    rot = np.repeat(np.arange(rotations), len(tx))
+    tx, ty = np.tile(tx, rotations), np.tile(ty, rotations)
+    for h in range(p.levels, -1, -1):
+        flat = fld.levels[h].ravel()
+        score = flat[query.base[rot] + (ty * n + tx)[:, None]].mean(axis=1)
+        count = p.beam if h else p.refine
+        keep = np.argpartition(-score, count)[:count] if len(score) > count else np.arange(len(score))
+        rot, tx, ty, score = rot[keep], tx[keep], ty[keep], score[keep]
+        if h == 0:
+            return rot, tx, ty, score
+        half = 2 ** (h - 1)
+        dx, dy = np.array([0, half, 0, half]), np.array([0, 0, half, half])
+        rot = np.repeat(rot, 4)
+        tx, ty = (np.repeat(tx, 4) + np.tile(dx, len(keep)), np.repeat(ty, 4) + np.tile(dy, len(keep)))
+        inside = (tx <= last) & (ty <= last)
+        rot, tx, ty = rot[inside], tx[inside], ty[inside]
+    raise AssertionError("unreachable")
+
+
+def _se2(x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def icp_point_to_line(src: np.ndarray, fld: Field, pose: np.ndarray, max_distance: float,
+                      iterations: int) -> np.ndarray:
+    """Refine pose (3x3) mapping src into the field's map: point-to-line Gauss-Newton, nearest neighbours
+    within max_distance (halved down to the last third of the iterations)."""
+    pose = pose.copy()
+    for it in range(iterations):
+        distance = max_distance * (2.0 if it < iterations // 3 else 1.0)
+        q = src @ pose[:2, :2].T + pose[:2, 2]
+        d, j = fld.tree.query(q, distance_upper_bound=distance)
+        m = np.isfinite(d)
+        if m.sum() < 3:
+            break
+        q, nrm, tgt = q[m], fld.normals[j[m]], fld.points[j[m]]
+        r = np.einsum("ij,ij->i", q - tgt, nrm)
+        jac = np.stack([nrm[:, 1] * q[:, 0] - nrm[:, 0] * q[:, 1], nrm[:, 0], nrm[:, 1]], axis=1)
+        w = 1.0 / np.maximum(1.0, np.abs(r) / (0.5 * max_distance))  # Huber-like
+        a = jac.T @ (jac * w[:, None]) + 1e-9 * np.eye(3)
+        dtheta, dx, dy = np.linalg.solve(a, -(jac.T @ (w * r)))
+        pose = _se2(dx, dy, dtheta) @ pose
+        if abs(dtheta) < 1e-5 and math.hypot(dx, dy) < 1e-4:
+            break
+    return pose
+
+
+def _field_values(src: np.ndarray, fld: Field, poses: np.ndarray, p: MatchParams) -> np.ndarray:
+    """(len(poses), len(src)) finest-level likelihood of src under each pose (0 outside the grid)."""
+    q = np.einsum("kij,nj->kni", poses[:, :2, :2], src) + poses[:, None, :2, 2]
+    c = np.floor((q + p.half_extent) / p.resolution).astype(np.int64)
+    inside = ((c >= 0) & (c < p.cells)).all(axis=2)
+    flat = np.where(inside, c[..., 1] * p.cells + c[..., 0], 0)
+    return np.where(inside, fld.levels[0].ravel()[flat], 0.0)
+
+
+def _subsample(pts: np.ndarray, count: int) -> np.ndarray:
+    return pts[:: max(1, math.ceil(len(pts) / count))]
+
+
+def match(query: Query, fld: Field, p: MatchParams) -> dict:
+    """Search query over 360 degrees and the window against fld; {ok, reason, score, likelihood, pose, yaw}.
+
+    The `refine` best search results are rescored with all query points, the best is refined by ICP (kept
+    only if ICP does not lower its likelihood). score = share of the query's points within inlier_distance
+    of the map (read off the distance field), likelihood = their mean likelihood."""
+    if len(query.points) < p.min_points or fld.size < p.min_points:
+        return {"ok": False, "reason": f"too few points (query {len(query.points)}, map {fld.size}, "
+                f"need {p.min_points})", "score": 0.0, "likelihood": 0.0, "pose": np.eye(3), "yaw": 0.0}
+    rot, tx, ty, _ = _search(query, fld, p)
+    theta = p.thetas[rot]
+    seeds = np.zeros((len(rot), 3, 3))
+    seeds[:, 0, 0], seeds[:, 0, 1], seeds[:, 1, 0], seeds[:, 1, 1] = (np.cos(theta), -np.sin(theta),
+                                                                      np.sin(theta), np.cos(theta))
+    seeds[:, 0, 2], seeds[:, 1, 2], seeds[:, 2, 2] = -p.window + tx * p.resolution, -p.window + ty * p.resolution, 1
+    src = query.points
+    best = int(np.argmax(_field_values(src, fld, seeds, p).mean(axis=1)))
+    seed = seeds[best]
+    pose = icp_point_to_line(_subsample(src, 256), fld, seed, p.inlier_distance, p.icp_iterations)
+    if np.abs(pose[:2, 2]).max() > p.window + 2 * p.resolution:  # ICP slid out of the window
+        pose = seed
+    values = _field_values(src, fld, np.stack([seed, pose]), p)
+    if values[1].mean() < values[0].mean():
+        pose, values = seed, values[:1]
+    inlier_level = math.exp(-0.5 * (p.inlier_distance / p.sigma) ** 2)
+    vals = values[-1]
+    return {"ok": True, "reason": "", "score": float((vals >= inlier_level).mean()), "likelihood": float(vals.mean()),
+            "pose": pose, "yaw": float(math.atan2(pose[1, 0], pose[0, 0]))}
+
+
+def mirrored(points_xy: np.ndarray) -> np.ndarray:
+    """The scan reflected about the sensor's x axis: the scene's statistics, no rigid motion of it."""
+    out = np.array(points_xy, dtype=np.float64, copy=True)
+    out[:, 1] *= -1.0
+    return out
+
+
+def to_4x4(pose: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:2, :2] = pose[:2, :2]
+    out[:2, 3] = pose[:2, 2]
+    return out

@@ -1,0 +1,73 @@
+"""Local submaps: a frame plus its temporal neighbours within a few metres of travel, in the frame's coordinates.
+
+One 2D laser scan of 180 degrees shares little with the same place seen from another heading; the
+neighbourhood the robot swept while passing shares much more (Cartographer matches scans to submaps for
+this reason). The neighbours are placed with the temporal registrations (link k maps scan k+1 into scan
+k's frame), chained, and the union is voxelised. A failed link ends the chain on that side.
+
+Planar (x, y) arrays and 3x3 SE(2) matrices; pure functions of plain values.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def se2(x: float, y: float, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def se2_inv(t: np.ndarray) -> np.ndarray:
+    r = t[:2, :2]
+    out = np.eye(3)
+    out[:2, :2] = r.T
+    out[:2, 2] = -r.T @ t[:2, 2]
+    return out
+
+
+def transform_xy(t: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    return xy @ t[:2, :2].T + t[:2, 2]
+
+
+def voxelise_xy(xy: np.ndarray, voxel: float) -> np.ndarray:
+    """Mean point of each occupied voxel (2D), in the order of the voxel keys."""
+    if len(xy) == 0:
+        return np.zeros((0, 2))
+    cell = np.floor(xy / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    out = np.zeros((len(counts), 2))
+    np.add.at(out, inverse, xy)
+    return out / counts[:, None]
+
+
+def submap_members(i: int, links: np.ndarray, link_ok: np.ndarray, radius: float,
+                   max_frames: int) -> list[tuple[int, np.ndarray]]:
+    """[(j, T_ij)] of frame i's submap (i itself first): frames reached along the temporal chain within
+    `radius` metres of travel and at most `max_frames` steps each way; T_ij maps j's points into i's frame.
+
+    links: (N-1, 3, 3), link k maps frame k+1 into frame k; link_ok (N-1,) says which links hold."""
+    n = len(links) + 1
+    members = [(i, np.eye(3))]
+    for direction in (1, -1):
+        t, travel, j = np.eye(3), 0.0, i
+        for _ in range(max_frames):
+            k = j if direction == 1 else j - 1  # the link between j and its next frame that way
+            if not 0 <= k < n - 1 or not link_ok[k]:
+                break
+            step = links[k] if direction == 1 else se2_inv(links[k])
+            travel += float(np.hypot(*step[:2, 2]))
+            if travel > radius:
+                break
+            t = t @ step
+            j += direction
+            members.append((j, t.copy()))
+    return members
+
+
+def build_submap(i: int, scans_xy: list[np.ndarray], links: np.ndarray, link_ok: np.ndarray, *,
+                 radius: float, max_frames: int, voxel: float) -> tuple[np.ndarray, list[int]]:
+    """(voxelised (K, 2) points of frame i's submap in i's frame, the frames it holds)."""
+    members = submap_members(i, links, link_ok, radius, max_frames)
+    pts = np.concatenate([transform_xy(t, scans_xy[j]) for j, t in members]) if members else np.zeros((0, 2))
+    return voxelise_xy(pts, voxel), [j for j, _ in members]
