@@ -130,7 +130,7 @@ def test_pcm_pairs_and_clique():
     gt = relative_to_first(loop())
     odo = relative_to_first(drift(gt, rng, bias=0.0))
     src, dst, rel, good = closures(gt, rng, streak=0)
-    A = pairwise_consistency(planarise(odo), src, dst, planarise(rel), Noise())
+    A = pairwise_consistency(planarise(odo), src, dst, planarise(rel), Noise(odom_bias_r=0.0))  # unbiased odometry
     assert (A == A.T).all() and A.diagonal().all()
     assert A[np.ix_(good, good)].mean() > 0.95
     assert A[np.ix_(good, ~good)].mean() < 0.25  # a far-off pair tolerates more drift; the clique decides
@@ -150,6 +150,24 @@ def test_ate_is_blind_to_a_rigid_motion_and_sees_a_deformation():
     bent = gt.copy()
     bent[50:, 0, 3] += 1.0
     assert 0.3 < ate_rigid(bent, gt) < 0.6
+
+
+def test_unknown_odometry_steps_let_closures_place_the_frames_after_them():
+    rng = np.random.default_rng(5)
+    gt = relative_to_first(loop(200, laps=2, radius=40.0))  # 2.5 m steps
+    odo = relative_to_first(drift(gt, rng, bias=0.0))
+    broken = odo.copy()  # the registration 119 -> 120 failed: frame 120 repeats 119's pose, the rest follows
+    broken[120:] = odo[119][None] @ _inv(odo[120])[None] @ odo[120:]
+    weak = np.zeros(199, bool)
+    weak[119] = True
+    src = np.arange(0, 100, 5)
+    dst = src + 100
+    rel = _inv(gt[src]) @ gt[dst]
+    res = check_closures(broken, src, dst, rel, method="gnc", weak_steps=weak)
+    assert res.consistent.all()
+    assert ate_rigid(res.poses, gt) < 0.3 < ate_rigid(broken, gt)
+    trusted = check_closures(broken, src, dst, rel, method="none")  # the repeated pose taken as measured
+    assert ate_rigid(trusted.poses, gt) > 2 * ate_rigid(res.poses, gt)
 
 
 def test_check_closures_refuses_unknown_method_and_dof():

@@ -36,6 +36,7 @@ class Noise:
     odom_r: float = 0.01  # radians per step
     closure_t: float = 0.2  # metres
     closure_r: float = 0.05  # radians
+    odom_bias_r: float = 0.002  # radians per step of systematic heading drift PCM allows for (grows with steps^2)
 
 
 @dataclass
@@ -153,7 +154,8 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
     The loop a -> odometry -> b -> odometry is tested with a chi-square test (`probability`, 2 or 3 degrees
     of freedom in the plane, 6 in 3D). Its covariance: both closures' noise plus the odometry drift over the
     steps between them (s steps: s * odom_t^2 in translation, s * odom_r^2 in rotation, and the rotation
-    drift acting on the lever arm: s * odom_r^2 * L^2 with L the distance spanned). Pairs whose frames lie in
+    drift acting on the lever arm: s * odom_r^2 * L^2 with L the distance spanned; a systematic heading
+    drift odom_bias_r adds (s * odom_bias_r)^2 to the rotation drift). Pairs whose frames lie in
     different runs cannot be tested (no odometry between them) and count as consistent."""
     from scipy.stats import chi2
 
@@ -184,8 +186,9 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
         err_r = _angle(R)
         steps = (np.abs(src[a, None] - src[None, :]) + np.abs(dst[a, None] - dst[None, :])).astype(np.float64)
         lever = np.maximum(np.abs(path[src[a], None] - path[None, src]), np.abs(path[dst[a], None] - path[None, dst]))
-        var_r = 2 * noise.closure_r ** 2 + steps * noise.odom_r ** 2
-        var_t = 2 * noise.closure_t ** 2 + steps * noise.odom_t ** 2 + steps * noise.odom_r ** 2 * lever ** 2
+        rot_drift = steps * noise.odom_r ** 2 + (steps * noise.odom_bias_r) ** 2
+        var_r = 2 * noise.closure_r ** 2 + rot_drift
+        var_t = 2 * noise.closure_t ** 2 + steps * noise.odom_t ** 2 + rot_drift * lever ** 2
         if dof == 3:
             err_t = err_t[..., :2]
         m_r = err_r ** 2 / var_r  # in 3D, angle^2 = the squared norm of the rotation vector
@@ -253,11 +256,13 @@ def _sigmas(t: float, r: float, dof: int) -> np.ndarray:
 
 def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, noise: Noise, *,
              dof: int = 3, rotation_only: np.ndarray | None = None, probability: float = 0.99,
-             runs: np.ndarray | None = None, robust: bool = True) -> tuple[np.ndarray, np.ndarray]:
+             runs: np.ndarray | None = None, robust: bool = True,
+             weak_steps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(optimised poses (N,4,4), per-closure GNC weight (K,)) for odometry + closures.
 
-    Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers; the
-    closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
+    Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers
+    (weak_steps (N-1,) True: a step the odometry does not know, e.g. no registration; it gets a loose
+    noise so that closures place the frames after it); the closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
     chi-square bound at `probability`. robust=False: plain Levenberg-Marquardt, every weight 1."""
     import gtsam
 
@@ -286,11 +291,13 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
             known.append(graph.size())
             graph.add(Prior(i, _gtsam_pose(X[i], dof), first_prior if i == 0 else loose_prior))
     odo_noise = diag(_sigmas(noise.odom_t, noise.odom_r, dof))
+    unknown_step = diag(_sigmas(100.0, math.pi, dof))
+    weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
     steps = _inv(X[:-1]) @ X[1:]
     for i in range(n - 1):
         if runs[i] == runs[i + 1]:
             known.append(graph.size())
-            graph.add(Between(i, i + 1, _gtsam_pose(steps[i], dof), odo_noise))
+            graph.add(Between(i, i + 1, _gtsam_pose(steps[i], dof), unknown_step if weak[i] else odo_noise))
     full = diag(_sigmas(noise.closure_t, noise.closure_r, dof))
     rot = diag(_sigmas(1e3, noise.closure_r, dof))  # translation unknown: effectively unconstrained
     closure_index = []
@@ -316,13 +323,15 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
 def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, *,
                    noise: Noise = Noise(), dof: int = 3, method: str = "pcm+gnc",
                    rotation_only: np.ndarray | None = None, probability: float = 0.99,
-                   runs: np.ndarray | None = None, min_clique: int = 2) -> ConsistencyResult:
+                   runs: np.ndarray | None = None, weak_steps: np.ndarray | None = None,
+                   min_clique: int = 2) -> ConsistencyResult:
     """Which closures are consistent with the odometry and with each other, and the optimised poses.
 
     method: "pcm+gnc" (PCM's largest consistent set, then GNC over it: a closure must pass both),
     "gnc" (GNC over all closures), "pcm" (PCM only; poses optimised over the kept set without a robust
     loss), "none" (every closure kept; plain least squares). A PCM set smaller than `min_clique` keeps
-    nothing: a lone closure cannot be checked against another."""
+    nothing: a lone closure cannot be checked against another. weak_steps (N-1,) bool: odometry steps
+    that are unknown (see optimise); PCM does not test loops across them."""
     if method not in METHODS:
         raise ValueError(f"method {method!r}: one of {', '.join(METHODS)}")
     if dof not in (3, 6):
@@ -337,10 +346,14 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     rot_only = np.zeros(k, dtype=bool) if rotation_only is None else np.asarray(rotation_only, dtype=bool)
     seconds = {}
     kept = np.ones(k, dtype=bool)
+    n = len(X)
+    runs = np.zeros(n, dtype=np.int64) if runs is None else np.asarray(runs, dtype=np.int64)
+    weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
     if method in ("pcm+gnc", "pcm") and k:
         t0 = time.perf_counter()
+        segments = runs * (n + 1) + np.concatenate([[0], np.cumsum(weak)])  # odometry-connected stretches
         adjacency = pairwise_consistency(X, src, dst, Z, noise, dof=dof, rotation_only=rot_only,
-                                         probability=probability, runs=runs)
+                                         probability=probability, runs=segments)
         kept = max_clique(adjacency)
         if kept.sum() < min_clique:
             kept[:] = False
@@ -348,7 +361,7 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     t0 = time.perf_counter()
     sel = np.flatnonzero(kept)
     poses, w = optimise(X, src[sel], dst[sel], Z[sel], noise, dof=dof, rotation_only=rot_only[sel],
-                        probability=probability, runs=runs, robust=method in ("pcm+gnc", "gnc"))
+                        probability=probability, runs=runs, robust=method in ("pcm+gnc", "gnc"), weak_steps=weak)
     seconds["optimise"] = time.perf_counter() - t0
     weight = np.full(k, np.nan)
     weight[sel] = w
