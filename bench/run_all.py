@@ -13,6 +13,8 @@ STEPS = [
     ["bench_expand.py"],
     ["bench_scaling.py"],
     ["bench_quality.py"],
+    ["bench_rosbag.py"],
+    ["bench_spacing.py"],
 ]
 
 

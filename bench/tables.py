@@ -82,6 +82,22 @@ def main() -> None:
             ["image", "keypoints", "pairs/s 1 process", "pairs/s 2 processes", "keypoint ms / frame"],
             [["x".join(map(str, d["image"])), d["features_requested"], d["one_core"]["pairs_per_s_wall"],
               d["two_processes"]["pairs_per_s_wall"], d["keypoint_ms_per_frame"]]]))
+    if (b := load("rosbag")):
+        parts.append("### Reading ROS bags (KITTI-size PointCloud2 at 10 Hz + Odometry at 50 Hz, one core, "
+                     "`python bench/bench_rosbag.py`)\n" + machine_line(b) + "\n\n" + table(
+                         ["format", "frames", "log GB", "open s", "frames/s decoded", "frames/s with open",
+                          "peak RSS MB"],
+                         [[r["format"], r["frames"], r["log_gb"], r["open_s"], r["frames_per_s"],
+                           r["frames_per_s_with_open"], r["peak_rss_mb"]] for r in b["rows"]]))
+    if (sp := load("spacing")):
+        chosen = [r for r in sp["rows"] if r["min_spacing_m"] in (0.0, 0.5, 1.0)]
+        parts.append(f"### Frame spacing on real trajectories (window of {sp['window']} frames, "
+                     "`python bench/bench_spacing.py`)\n" + machine_line(sp) + "\n\n" + table(
+                         ["trajectory", "min_spacing m", "frames kept", "standing share", "median step m",
+                          "median window m", "p90 window m", "windows < 1 m"],
+                         [[r["trajectory"], r["min_spacing_m"], f"{r['kept']} / {r['frames']}", r["standing_share"],
+                           r["median_step_m"], r["median_window_m"], r["p90_window_m"], r["windows_under_1m"]]
+                          for r in chosen]))
     if (p := load("profile")):
         parts.append(f"### Profile of a full run (N = {p['frames']}, cProfile, {p['workers']} worker: serial cost, "
                      "`python bench/profile_run.py`)\n" + machine_line(p) + "\n\n" + table(

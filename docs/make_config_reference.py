@@ -27,7 +27,12 @@ SECTION_INTRO = {
     "run": "What to run and where: variant, epochs, seed, the executor for the parallel stages and the "
            "torch device. Only `seed` (train) and `variant` (evaluate) enter cache keys: moving a run from "
            "the local executor to a dask cluster, or from CPU to GPU, reuses its cache.",
-    "ingest": "How frames are read and preprocessed once: network inputs (points per cloud, panorama size) "
+    "ingest": "How frames are read and preprocessed once: which topics of a ROS bag (`topic`, `odom_topic`), "
+              "which frames (`min_spacing`, `min_interval` thin a 10-20 Hz log with stops before anything else "
+              "reads it; `min_spacing` needs odometry, so today it acts on ROS bags with nav_msgs/Odometry: "
+              "0.5 m removes every standing frame of the KITTI 00/05 and CARMEN trajectories and keeps the "
+              "median 5-frame window at 4.4-5.3 m, near the simulator's 1 m spacing the defaults were set on; "
+              "see `bench/bench_spacing.py`), network inputs (points per cloud, panorama size) "
               "and verification data (downsampled clouds with normals and Scan Contexts for LiDAR, ORB "
               "keypoints for panoramas). A change reruns the whole pipeline, except for `chunk_frames`.",
     "temporal": "The initial pseudo labels. With `source = \"temporal\"` positives of frame i are the frames "

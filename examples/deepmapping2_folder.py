@@ -64,8 +64,10 @@ def main() -> int:
             raise SystemExit(f"error: {export / name} not found (run `tfvpr-pipeline run` first)")
     if args.out.exists() and any(args.out.iterdir()):
         raise SystemExit(f"error: {args.out} exists and is not empty")
-    dataset = args.dataset or Path(json.loads((args.run / "run.json").read_text())["dataset"])
-    spec = open_dataset(dataset)
+    info = json.loads((args.run / "run.json").read_text())
+    dataset = args.dataset or Path(info["dataset"])
+    ingest = info.get("config", {}).get("ingest", {})  # a ROS bag: the topics the run read
+    spec = open_dataset(dataset, ingest.get("topic", ""), ingest.get("odom_topic", ""))
     if spec.modality != "lidar":
         raise SystemExit(f"error: DeepMapping2 maps LiDAR scans; {dataset} is {spec.modality}")
 

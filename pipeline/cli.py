@@ -68,7 +68,8 @@ def main(version: bool = typer.Option(False, "--version", callback=_version, is_
 
 @app.command()
 @friendly
-def run(dataset: Path = typer.Argument(..., help="dataset folder (generic, KITTI odometry or CARMEN logs)"),
+def run(dataset: Path = typer.Argument(..., help="dataset folder (generic, KITTI odometry or CARMEN logs) or a "
+                                                 "ROS bag (.bag, ROS 2 bag folder, .mcap)"),
         out: Optional[Path] = typer.Option(None, "--out", help="run directory (default: runs/<dataset name>)"),
         config: Optional[Path] = typer.Option(None, "--config", help="a pipeline.toml with your settings"),
         set_: List[str] = typer.Option([], "--set", help="override one key: section.key=value (repeatable)"),
@@ -78,12 +79,17 @@ def run(dataset: Path = typer.Argument(..., help="dataset folder (generic, KITTI
         executor: Optional[str] = typer.Option(None, "--executor", help="local | dask"),
         scheduler: Optional[str] = typer.Option(None, "--scheduler", help="dask scheduler address tcp://host:port"),
         force: List[str] = typer.Option([], "--force", help="rerun this stage and everything after it"),
+        topic: Optional[str] = typer.Option(None, "--topic", help="ROS bag: the sensor topic (= --set ingest.topic=)"),
+        odom_topic: Optional[str] = typer.Option(None, "--odom-topic",
+                                                 help="ROS bag: the nav_msgs/Odometry topic (= --set ingest.odom_topic=)"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bars, warnings only")) -> None:
     """Run the whole pipeline on DATASET (resumes from the run directory's cache)."""
     from pipeline.config import resolve_config
     from pipeline.job import run_job
 
     _setup_logging(quiet)
+    set_ = list(set_) + [f"ingest.{key}={value}" for key, value in (("topic", topic), ("odom_topic", odom_topic))
+                         if value is not None]
     conf = resolve_config(config, variant, set_, epochs, seed, executor, scheduler)
     run_dir = out or Path("runs") / dataset.resolve().name
     run_job(dataset, run_dir, conf, set(force), quiet, argv=sys.argv)
@@ -114,6 +120,24 @@ def simulate(out: Path = typer.Argument(..., help="folder to create (must be emp
         raise ConfigError("--frames must be at least 1", where="--frames")
     simulate_dataset(out, modality, frames, seed, progress=make_progress(quiet))
     typer.echo(f"simulated {frames} {modality} frames into {out}")
+
+
+@app.command()
+@friendly
+def inspect(log_path: Path = typer.Argument(..., metavar="LOG", help="a ROS .bag, a ROS 2 bag folder or a .mcap")) -> None:
+    """List a ROS bag's topics: type, messages, rate and what each would give the pipeline."""
+    from schemas.errors import DatasetError
+    from stages.io.bagstream import inspect_log, is_bag_path
+
+    if not is_bag_path(log_path):
+        raise DatasetError("not a ROS bag (.bag, .mcap, .db3 or a folder with metadata.yaml)", where=log_path)
+    topics = inspect_log(log_path)
+    width = max([len(t.topic) for t in topics] + [5])
+    typer.echo(f"{'topic':<{width}}  {'type':<30} {'messages':>9} {'rate Hz':>8}  gives")
+    for t in topics:
+        rate = f"{t.rate_hz:.2f}" if t.rate_hz is not None else "-"
+        gives = {"lidar": "lidar frames", "panorama": "panorama frames", "odometry": "odometry"}.get(t.role, "-")
+        typer.echo(f"{t.topic:<{width}}  {t.msgtype:<30} {t.count:>9} {rate:>8}  {gives}")
 
 
 @app.command()

@@ -49,8 +49,14 @@ def resolve_device(choice: str) -> str:
 def open_plan(dataset_dir: Path, conf: PipelineConfig):
     """(dataset spec, planned nodes) for a dataset and a resolved config."""
     from stages.io.dataset import input_manifest, open_dataset
+    from stages.io.spacing import thin_dataset
 
-    spec = open_dataset(Path(dataset_dir).resolve())  # absolute: dask workers elsewhere read frames by path
+    # absolute: dask workers elsewhere read frames by path
+    spec = open_dataset(Path(dataset_dir).resolve(), conf.ingest.topic, conf.ingest.odom_topic)
+    spec, thinned = thin_dataset(spec, conf.ingest.min_spacing, conf.ingest.min_interval)
+    if thinned:
+        log.info("%s: %d of %d frames kept (ingest.min_spacing = %g m, ingest.min_interval = %g s)", spec.root,
+                 len(spec.frames), len(spec.frames) + thinned, conf.ingest.min_spacing, conf.ingest.min_interval)
     n_frames, has_poses = dataset_summary(spec)
     check_config(conf, n_frames, has_poses, spec.root, spec.modality)
     return spec, build_plan(conf, input_manifest(spec), spec.modality, has_poses)
@@ -150,7 +156,7 @@ def _run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[
         except OSError as exc:
             raise PipelineError(f"cannot write the run log: {exc.strerror or exc}", where=run_dir / "log.txt") from None
         # "device" is the requested one until a stage runs and resolves it (a rerun that reuses all has none)
-        record = {"dataset": str(spec.root), "modality": spec.modality, "layout": spec.layout,
+        record = {"dataset": str(Path(dataset_dir).resolve()), "modality": spec.modality, "layout": spec.layout,
                   "frames": len(spec.frames), "command": argv or sys.argv, "seed": conf.run.seed,
                   "variant": conf.run.variant, "config": conf.model_dump(mode="json"), "versions": versions(),
                   "device": conf.run.device, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}

@@ -30,6 +30,15 @@ class RunConfig(Section):
 
 
 class IngestConfig(Section):
+    topic: str = Field("", description="ROS bag: the sensor topic to read (PointCloud2, LaserScan, Image or "
+                                        "CompressedImage); empty = the log's only one (--topic)")
+    odom_topic: str = Field("", description="ROS bag: the nav_msgs/Odometry topic; empty = the log's only one "
+                                             "(--odom-topic)")
+    min_spacing: float = Field(
+        0.5, ge=0, description="metres; a frame is kept only this far from the last kept one by the dataset's "
+                               "odometry (ROS bags), before anything else reads it; 0 = off; no odometry: no effect")
+    min_interval: float = Field(
+        0.0, ge=0, description="seconds; a frame is kept only this long after the last kept one; 0 = off")
     on_bad_frame: Literal["error", "skip"] = Field(
         "error", description="a corrupt frame stops the run (error) or is dropped and recorded (skip)")
     lidar_points: int = Field(1024, ge=16, description="points per cloud fed to the network")

@@ -66,7 +66,7 @@ def _chunk_specs(spec, chunk: int) -> list[tuple[int, object]]:
     for first in range(0, len(spec.frames), chunk):
         stop = first + chunk
         sub = dataclasses.replace(
-            spec, frames=spec.frames[first:stop], poses=None, timestamps=None,
+            spec, frames=spec.frames[first:stop], poses=None, timestamps=None, odometry=None,
             inline_points=spec.inline_points[first:stop] if spec.inline_points is not None else None)
         chunks.append((first, sub))
     return chunks
@@ -183,6 +183,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         columns.update(gt_x=poses[:, 0, 3], gt_y=poses[:, 1, 3], gt_z=poses[:, 2, 3], gt_yaw=_yaw(poses))
     else:
         columns.update({k: [None] * len(keep) for k in ("gt_x", "gt_y", "gt_z", "gt_yaw")})
+    if spec.odometry is not None:  # the dataset's own odometry (a ROS bag's nav_msgs/Odometry), per kept frame
+        np.save(out / "odometry.npy", spec.odometry[keep])
     pq.write_table(pa.table(columns, schema=frames_schema()), out / "frames.parquet")
     meta = {"vertical_fov": _vertical_fov(spec, p) if spec.modality == "panorama" else None,
             "modality": spec.modality, "layout": spec.layout, "name": spec.name, "frames": len(keep),

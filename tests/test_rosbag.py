@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("rosbags")
 
 from schemas.errors import DatasetError  # noqa: E402
-from stages.io import rosbag, rosmsgs, spacing  # noqa: E402
+from stages.io import bagstream, rosmsgs, spacing  # noqa: E402
 from tests.bagfiles import KINDS, BagWriter, bare_mcap, kitti_clouds, write_kitti_bag  # noqa: E402
 
 LOG_FORMATS = KINDS + ("bare-mcap",)
@@ -29,8 +29,8 @@ def _finish(path: Path, fmt: str) -> Path:
     return bare_mcap(path) if fmt == "bare-mcap" else path
 
 
-def _read_all(path: Path, log: rosbag.BagLog) -> list[np.ndarray]:
-    return [rosbag.read_frame(path, log.topic, k, int(log.log_ns[k]), int(log.dup[k])) for k in range(len(log.log_ns))]
+def _read_all(path: Path, log: bagstream.BagLog) -> list[np.ndarray]:
+    return [bagstream.read_frame(path, log.topic, k, int(log.log_ns[k]), int(log.dup[k])) for k in range(len(log.log_ns))]
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +42,8 @@ def kitti(shared_data) -> list[np.ndarray]:
 def test_kitti_pointcloud2_bytes_identical_to_bin(kitti, tmp_path, fmt):
     path, kind = _log_path(tmp_path, fmt, "kitti")
     path = _finish(write_kitti_bag(path, kind, kitti), fmt)
-    assert rosbag.is_bag_path(path)
-    log = rosbag.open_log(path)  # the only sensor topic: chosen without --topic
+    assert bagstream.is_bag_path(path)
+    log = bagstream.open_log(path)  # the only sensor topic: chosen without --topic
     assert (log.topic, log.modality, len(log.log_ns)) == ("/velodyne_points", "lidar", 6)
     assert log.stamp_source == "header"
     assert np.allclose(np.diff(log.stamps), 0.1)
@@ -66,7 +66,7 @@ LAYOUTS = {
 def test_pointcloud2_layouts(kitti, tmp_path, layout):
     pts = kitti[0][:4000]  # 4000 real points: divisible by the organised height
     path = write_kitti_bag(tmp_path / "l.bag", "ros1", [pts], **LAYOUTS[layout])
-    log = rosbag.open_log(path)
+    log = bagstream.open_log(path)
     got = _read_all(path, log)[0]
     assert got.dtype == np.float32 and got.tobytes() == np.ascontiguousarray(pts[:, :3]).tobytes()
 
@@ -76,7 +76,7 @@ def test_organised_cloud_drops_no_returns(kitti, tmp_path):
     pts[::7, :3] = np.nan  # an organised cloud marks no-returns with NaN
     pts[3, 0] = np.inf
     path = write_kitti_bag(tmp_path / "o", "sqlite3", [pts], height=8)
-    got = _read_all(path, rosbag.open_log(path))[0]
+    got = _read_all(path, bagstream.open_log(path))[0]
     ok = np.isfinite(pts[:, :3]).all(axis=1)
     assert got.tobytes() == np.ascontiguousarray(pts[ok, :3]).tobytes()
 
@@ -86,7 +86,7 @@ def test_pointcloud2_without_xyz_is_one_line_error(tmp_path, kitti):
         msg = w.pointcloud2(kitti[0][:100], 10**18)
         msg.fields[0].name = "range"
         w.write("/points", "sensor_msgs/msg/PointCloud2", 10**18, msg)
-    log = rosbag.open_log(tmp_path / "b.bag")
+    log = bagstream.open_log(tmp_path / "b.bag")
     with pytest.raises(DatasetError, match=r"b\.bag: topic /points message 0: PointCloud2 has no field x"):
         _read_all(tmp_path / "b.bag", log)
 
@@ -130,7 +130,7 @@ def test_carmen_laserscan_and_odometry(shared_data, tmp_path, fmt):
     path, kind = _log_path(tmp_path, fmt, "fhw")
     no_return = _write_carmen_bag(path, kind, scans)
     path = _finish(path, fmt)
-    log = rosbag.open_log(path)  # /diagnostics is no sensor, /odom the only odometry
+    log = bagstream.open_log(path)  # /diagnostics is no sensor, /odom the only odometry
     assert (log.topic, log.odom_topic, log.modality) == ("/scan", "/odom", "lidar")
     assert np.allclose(log.stamps, [s for _, _, s in scans], atol=1e-6)  # header stamps, not receive times
     for got, (ranges, (x, y, th), _), pose in zip(_read_all(path, log), scans, log.odometry):
@@ -146,13 +146,13 @@ def test_carmen_laserscan_and_odometry(shared_data, tmp_path, fmt):
 def test_odometry_choice(shared_data, tmp_path):
     scans = _flaser(shared_data / "carmen" / "fhw-corrected.log.gz", 5)
     _write_carmen_bag(tmp_path / "two.bag", "ros1", scans, decoy_odometry=True)
-    assert rosbag.open_log(tmp_path / "two.bag").odometry is None  # two odometry topics: none guessed
-    log = rosbag.open_log(tmp_path / "two.bag", odom_topic="/odom_filtered")
+    assert bagstream.open_log(tmp_path / "two.bag").odometry is None  # two odometry topics: none guessed
+    log = bagstream.open_log(tmp_path / "two.bag", odom_topic="/odom_filtered")
     assert np.allclose(log.odometry[:, 0, 3], [-x for _, (x, _, _), _ in scans])
     with pytest.raises(DatasetError, match="no odometry topic '/odm'"):
-        rosbag.open_log(tmp_path / "two.bag", odom_topic="/odm")
+        bagstream.open_log(tmp_path / "two.bag", odom_topic="/odm")
     with pytest.raises(DatasetError, match="topic /scan holds sensor_msgs/msg/LaserScan, not nav_msgs"):
-        rosbag.open_log(tmp_path / "two.bag", odom_topic="/scan")
+        bagstream.open_log(tmp_path / "two.bag", odom_topic="/scan")
 
 
 def test_odometry_interpolated_between_messages():
@@ -188,7 +188,7 @@ def test_image_panorama(tmp_path, encoding, row_pad):
     with BagWriter(tmp_path / "cam", "mcap") as w:
         for k in range(3):
             w.write("/pano", "sensor_msgs/msg/Image", 10**18 + k, w.image(np.roll(img, k, 1), 10**18 + k, encoding, row_pad))
-    log = rosbag.open_log(tmp_path / "cam")
+    log = bagstream.open_log(tmp_path / "cam")
     assert log.modality == "panorama"
     for k, got in enumerate(_read_all(tmp_path / "cam", log)):
         assert got.dtype == np.uint8 and np.array_equal(got, np.roll(img, k, 1))
@@ -200,10 +200,10 @@ def test_compressed_panorama_and_a_portrait_image(tmp_path):
         w.write("/pano/compressed", "sensor_msgs/msg/CompressedImage", 10**18, w.compressed(img, 10**18, "png"))
         w.write("/pano/compressed", "sensor_msgs/msg/CompressedImage", 10**18 + 1,
                 w.compressed(img.transpose(1, 0, 2), 10**18 + 1, "png"))
-    log = rosbag.open_log(tmp_path / "c.bag")
-    assert np.array_equal(rosbag.read_frame(tmp_path / "c.bag", log.topic, 0, int(log.log_ns[0])), img)
+    log = bagstream.open_log(tmp_path / "c.bag")
+    assert np.array_equal(bagstream.read_frame(tmp_path / "c.bag", log.topic, 0, int(log.log_ns[0])), img)
     with pytest.raises(DatasetError, match="message 1: image is 32x96: an equirectangular panorama"):
-        rosbag.read_frame(tmp_path / "c.bag", log.topic, 1, int(log.log_ns[1]))
+        bagstream.read_frame(tmp_path / "c.bag", log.topic, 1, int(log.log_ns[1]))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -225,21 +225,21 @@ def two_sensor_bag(tmp_path, kitti) -> Path:
 
 def test_topic_choice(two_sensor_bag):
     with pytest.raises(DatasetError) as err:
-        rosbag.open_log(two_sensor_bag)
+        bagstream.open_log(two_sensor_bag)
     text = str(err.value)
     assert "\n" not in text and text.startswith(f"{two_sensor_bag}: several sensor topics; choose one with --topic")
     assert "/velodyne_points (sensor_msgs/msg/PointCloud2, 3 messages)" in text
     assert "/scan (sensor_msgs/msg/LaserScan, 3 messages)" in text and "/chatter" not in text
-    assert rosbag.open_log(two_sensor_bag, topic="/scan").modality == "lidar"
+    assert bagstream.open_log(two_sensor_bag, topic="/scan").modality == "lidar"
     for topic, problem in (("/nope", "no topic '/nope' in the log; topics: /chatter"),
                            ("/chatter", "topic /chatter holds std_msgs/msg/String, not a supported sensor type"),
                            ("/empty_points", "topic /empty_points has no messages")):
         with pytest.raises(DatasetError, match=problem):
-            rosbag.open_log(two_sensor_bag, topic=topic)
+            bagstream.open_log(two_sensor_bag, topic=topic)
 
 
 def test_inspect(two_sensor_bag):
-    topics = {t.topic: t for t in rosbag.inspect_log(two_sensor_bag)}
+    topics = {t.topic: t for t in bagstream.inspect_log(two_sensor_bag)}
     assert set(topics) == {"/velodyne_points", "/scan", "/chatter", "/empty_points"}
     assert topics["/scan"].count == 3 and math.isclose(topics["/scan"].rate_hz, 10.0)
     assert [topics[t].role for t in ("/velodyne_points", "/scan", "/chatter")] == ["lidar", "lidar", "unsupported"]
@@ -276,7 +276,7 @@ def test_broken_logs_are_one_line_errors(kitti, tmp_path):
              tmp_path / "absent.bag": "log does not exist"}
     for path, problem in cases.items():
         with pytest.raises(DatasetError) as err:
-            rosbag.open_log(path)
+            bagstream.open_log(path)
         assert str(err.value).startswith(f"{path}: ") and problem in str(err.value), str(err.value)
         assert "\n" not in str(err.value)
 
@@ -297,12 +297,12 @@ def test_a_damaged_message_names_the_message(kitti, tmp_path):
     damaged = tmp_path / "damaged.bag"
     damaged.write_bytes(bytes(raw))
     with pytest.raises(DatasetError, match=r"damaged\.bag: topic /velodyne_points message 3: unreadable ROS bag"):
-        rosbag.open_log(damaged)  # the index is intact; opening reads the topic once and finds the damage
-    log = rosbag.open_log(path)
+        bagstream.open_log(damaged)  # the index is intact; opening reads the topic once and finds the damage
+    log = bagstream.open_log(path)
     problems = {}
     for k in range(4):
         try:
-            rosbag.read_frame(path, log.topic, k, int(log.log_ns[k]))
+            bagstream.read_frame(path, log.topic, k, int(log.log_ns[k]))
         except DatasetError as exc:
             problems[k] = str(exc)
     assert sorted(problems) == [1, 2], problems
@@ -316,10 +316,10 @@ def test_equal_receive_times_are_told_apart(kitti, tmp_path):
         for k in range(4):
             t = 10**18 + (k // 2) * 10**8  # messages 0, 1 and 2, 3 share a receive time
             w.write("/p", "sensor_msgs/msg/PointCloud2", t, w.pointcloud2(kitti[k][:300], t + k))
-    log = rosbag.open_log(path)
+    log = bagstream.open_log(path)
     assert log.dup.tolist() == [0, 1, 0, 1]
     for k in (3, 1, 2, 0):  # any order: the cursor seeks back
-        got = rosbag.read_frame(path, "/p", k, int(log.log_ns[k]), int(log.dup[k]))
+        got = bagstream.read_frame(path, "/p", k, int(log.log_ns[k]), int(log.dup[k]))
         assert got.tobytes() == np.ascontiguousarray(kitti[k][:300, :3]).tobytes()
 
 

@@ -4,6 +4,7 @@ Three layouts are read in place (see DESIGN.md, "Dataset layout"):
   generic  DATASET/[dataset.toml] scans/*.bin|npy|pcd|ply or images/*.png|jpg, [poses.txt], [timestamps.txt]
   kitti    DATASET/sequences/NN/velodyne/*.bin, [DATASET/poses/NN.txt], sequences/NN/calib.txt
   carmen   DATASET/*.log[.gz] (or DATASET is one such file), FLASER messages
+  rosbag   a ROS 1 .bag, a ROS 2 bag folder (metadata.yaml + .db3 | .mcap) or a bare .mcap: one topic
 
 Every problem a user can cause is raised as DatasetError naming the file (and line / key).
 Frame files are only stat'ed by open_dataset; their content is checked by load_frame.
@@ -23,6 +24,7 @@ from stages.io.clouds import read_cloud
 from stages.io.generic import open_generic
 from stages.io.images import read_image
 from stages.io.kitti import open_kitti
+from stages.io.rosbag import bag_manifest, is_bag_path, load_bag_frame, open_rosbag
 from stages.io.spec import MODALITIES, TOML_NAME, DatasetSpec, FrameRecord
 
 TOML_TABLES = ("dataset", "sensor")
@@ -36,16 +38,23 @@ __all__ = ["DatasetSpec", "FrameRecord", "input_manifest", "load_frame", "open_d
 # public API
 
 
-def open_dataset(root: Path) -> DatasetSpec:
-    """Detect the layout of `root`, list its frames in time order, read poses / timestamps if present."""
+def open_dataset(root: Path, topic: str = "", odom_topic: str = "") -> DatasetSpec:
+    """Detect the layout of `root`, list its frames in time order, read poses / timestamps if present.
+    `topic` / `odom_topic` choose the topics of a ROS bag (empty: its only sensor / odometry topic)."""
     root = Path(root)
     if not root.exists():
         raise DatasetError("dataset path does not exist", where=root)
+    if is_bag_path(root):
+        return open_rosbag(root, topic, odom_topic)
+    if topic or odom_topic:
+        raise DatasetError("--topic / --odom-topic (ingest.topic, ingest.odom_topic) apply to ROS bags only",
+                           where=root)
     if root.is_file():
         if is_carmen_log(root):
             return open_carmen(root.parent, [root], carmen_stem(root.name), {}, [])
         raise DatasetError(
-            "a dataset must be a folder (or a CARMEN .log / .log.gz file)", where=root)
+            "a dataset must be a folder (or a CARMEN .log / .log.gz file, a ROS .bag / .mcap / .db3)",
+            where=root)
     try:
         entries = sorted(p for p in root.iterdir() if not p.name.startswith("."))
     except OSError as e:
@@ -72,8 +81,8 @@ def open_dataset(root: Path) -> DatasetSpec:
         return open_carmen(root, logs, name, sensor, side)
     found = ", ".join(p.name + ("/" if p.is_dir() else "") for p in entries[:8])
     raise DatasetError(
-        "unknown dataset layout: expected scans/ or images/ (generic), sequences/NN/velodyne/ (KITTI) "
-        f"or *.log / *.log.gz (CARMEN); found {found}", where=root)
+        "unknown dataset layout: expected scans/ or images/ (generic), sequences/NN/velodyne/ (KITTI), "
+        f"*.log / *.log.gz (CARMEN) or a ROS bag (metadata.yaml, *.bag); found {found}", where=root)
 
 
 def load_frame(spec: DatasetSpec, i: int) -> np.ndarray:
@@ -82,6 +91,8 @@ def load_frame(spec: DatasetSpec, i: int) -> np.ndarray:
         raise IndexError(f"frame {i} out of range 0..{len(spec.frames) - 1}")
     if spec.inline_points is not None:
         return spec.inline_points[i].copy()
+    if spec.layout == "rosbag":
+        return load_bag_frame(spec, i)
     path = spec.root / spec.frames[i].source
     try:
         if spec.modality == "panorama":
@@ -97,6 +108,8 @@ def load_frame(spec: DatasetSpec, i: int) -> np.ndarray:
 
 def input_manifest(spec: DatasetSpec) -> list[tuple[str, int, int]]:
     """(name relative to root, size, mtime_ns) of every file the dataset is read from, sorted by name."""
+    if spec.layout == "rosbag":
+        return bag_manifest(spec)
     names = {rec.source.split("#", 1)[0] if spec.layout == "carmen" else rec.source for rec in spec.frames}
     names.update(spec.side_files)
     manifest = []

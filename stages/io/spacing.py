@@ -53,3 +53,25 @@ def window_spans(positions: np.ndarray, runs: np.ndarray, window: int) -> np.nda
         d = np.linalg.norm(pos[window:] - pos[:-window], axis=1)
         out[:-window] = np.where(same, d, np.nan)
     return out
+
+
+def thin_dataset(spec, min_spacing: float, min_interval: float):
+    """(spec of the kept frames, frames dropped): `thin_indices` on a DatasetSpec by its odometry (never
+    its ground-truth poses) and timestamps; the same spec when nothing is dropped."""
+    import dataclasses
+
+    odometry = getattr(spec, "odometry", None)
+    runs = np.asarray([rec.run for rec in spec.frames])
+    keep = thin_indices(runs, spec.timestamps, None if odometry is None else odometry[:, :3, 3],
+                        min_spacing, min_interval)
+    if len(keep) == len(spec.frames):
+        return spec, 0
+
+    def pick(values):
+        return None if values is None else values[keep]
+
+    thinned = dataclasses.replace(
+        spec, frames=[spec.frames[i] for i in keep], poses=pick(spec.poses), timestamps=pick(spec.timestamps),
+        odometry=pick(odometry),
+        inline_points=None if spec.inline_points is None else [spec.inline_points[i] for i in keep])
+    return thinned, len(spec.frames) - len(keep)

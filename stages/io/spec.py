@@ -14,16 +14,16 @@ TOML_NAME = "dataset.toml"
 
 @dataclass(frozen=True)
 class FrameRecord:
-    source: str  # path relative to the dataset root, or "<log>#<k>" for CARMEN scan k
+    source: str  # path relative to the dataset root, "<log>#<k>" for CARMEN scan k, "<log>#<topic>#<k>" for a bag
     run: int  # run / sequence id, 0.. in time order (windows must not cross runs)
 
 
 @dataclass
 class DatasetSpec:
-    root: Path  # for a CARMEN log given as a file: the folder holding it
+    root: Path  # for a CARMEN log given as a file or a ROS bag: the folder holding it
     name: str
     modality: str  # "lidar" | "panorama"
-    layout: str  # "generic" | "kitti" | "carmen"
+    layout: str  # "generic" | "kitti" | "carmen" | "rosbag"
     frames: list[FrameRecord]
     poses: np.ndarray | None  # (N,4,4) float64 sensor-to-world
     timestamps: np.ndarray | None  # (N,) float64
@@ -31,3 +31,4 @@ class DatasetSpec:
     # Side files (poses, timestamps, calib, dataset.toml), relative to root: part of the input manifest.
     side_files: list[str] = field(default_factory=list)
     sensor: dict = field(default_factory=dict)  # the free-form [sensor] table of dataset.toml
+    odometry: np.ndarray | None = None  # (N,4,4) float64 the dataset's own odometry (ROS bags), not ground truth
