@@ -108,8 +108,8 @@ def main() -> None:
         mine = sorted((r for r in rows if r["format"] == kind), key=lambda r: r["frames"])
         if len(mine) > 1:
             result.setdefault("rss_growth_mb", {})[kind] = round(mine[-1]["peak_rss_mb"] - mine[0]["peak_rss_mb"], 1)
-    (RESULTS / "bagstream.json").write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {RESULTS / 'bagstream.json'}")
+    (RESULTS / "rosbag.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {RESULTS / 'rosbag.json'}")
 
 
 if __name__ == "__main__":
