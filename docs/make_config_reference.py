@@ -29,7 +29,7 @@ SECTION_INTRO = {
            "the local executor to a dask cluster, or from CPU to GPU, reuses its cache.",
     "ingest": "How frames are read and preprocessed once: which topics of a ROS bag (`topic`, `odom_topic`), "
               "which frames (`min_spacing`, `min_interval` thin a 10-20 Hz log with stops before anything else "
-              "reads it; `min_spacing` needs odometry, so today it acts on ROS bags with nav_msgs/Odometry: "
+              "reads it; `min_spacing` acts on datasets that bring their own odometry (a ROS bag's nav_msgs/Odometry): "
               "0.5 m removes every standing frame of the KITTI 00/05 and CARMEN trajectories and keeps the "
               "median 5-frame window at 4.4-5.3 m, near the simulator's 1 m spacing the defaults were set on; "
               "see `bench/bench_spacing.py`), network inputs (points per cloud, panorama size) "

@@ -35,8 +35,9 @@ class IngestConfig(Section):
     odom_topic: str = Field("", description="ROS bag: the nav_msgs/Odometry topic; empty = the log's only one "
                                              "(--odom-topic)")
     min_spacing: float = Field(
-        0.5, ge=0, description="metres; a frame is kept only this far from the last kept one by the dataset's "
-                               "odometry (ROS bags), before anything else reads it; 0 = off; no odometry: no effect")
+        0.5, ge=0, description="metres; a frame is kept only this far from the last kept one by the dataset's own "
+                               "odometry (never ground truth), before anything else reads it; 0 = off; a dataset "
+                               "without odometry: no effect")
     min_interval: float = Field(
         0.0, ge=0, description="seconds; a frame is kept only this long after the last kept one; 0 = off")
     on_bad_frame: Literal["error", "skip"] = Field(
