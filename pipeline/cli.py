@@ -175,11 +175,12 @@ def demo(out: Path = typer.Option(Path("runs/demo"), "--out", help="run director
 @friendly
 def embed(model: Path = typer.Argument(..., help="a RUN/model folder"),
           dataset: Path = typer.Argument(..., help="a dataset to embed with it"),
-          out: Path = typer.Option(..., "--out", help="descriptors .npy to write (float32 N x D)")) -> None:
+          out: Path = typer.Option(..., "--out", help="descriptors .npy to write (float32 N x D)"),
+          topic: str = typer.Option("", "--topic", help="ROS bag: the sensor topic (empty: its only one)")) -> None:
     """Embed a new sequence with a trained model (generalisation, or querying one run against another)."""
     from stages.learning.embedding import embed_dataset
 
-    n, dim = embed_dataset(model, dataset, out)
+    n, dim = embed_dataset(model, dataset, out, topic=topic)
     typer.echo(f"wrote {n} x {dim} descriptors to {out}")
 
 

@@ -165,3 +165,8 @@ def test_whole_run_on_a_real_laser_log_bag(carmen_bag, tmp_path):
     assert json.loads((run / "run.json").read_text())["dataset"] == str(carmen_bag.resolve())
     status = _cli("status", run)
     assert status.returncode == 0 and "missing" not in status.stdout and "stale" not in status.stdout, status.stdout
+    two = carmen_bag.with_name("fhw-two.bag")  # the trained model on another log, one of its two topics
+    assert _cli("embed", run / "model", two, "--out", tmp_path / "d.npy").returncode == 2
+    result = _cli("embed", run / "model", two, "--topic", "/scan_front", "--out", tmp_path / "d.npy")
+    assert result.returncode == 0, result.stderr
+    assert np.load(tmp_path / "d.npy").shape[0] == 160  # every message: embed does not thin

@@ -16,7 +16,7 @@ def network_input(raw: np.ndarray, index: int, modality: str, p: dict) -> np.nda
     return panorama_network_input(raw, p["panorama_height"], p["panorama_width"])
 
 
-def embed_dataset(model_dir: Path, dataset_dir: Path, out: Path, batch: int = 64) -> tuple[int, int]:
+def embed_dataset(model_dir: Path, dataset_dir: Path, out: Path, batch: int = 64, topic: str = "") -> tuple[int, int]:
     from stages.learning.nets import load_model
     from stages.io.dataset import load_frame, open_dataset
     from stages.learning.training import embed
@@ -25,7 +25,7 @@ def embed_dataset(model_dir: Path, dataset_dir: Path, out: Path, batch: int = 64
         raise DatasetError("this model folder holds a training-free baseline (scancontext / vlad); `embed` needs "
                            "the trained network of a learned variant", where=model_dir)
     model, extra = load_model(model_dir)
-    spec = open_dataset(dataset_dir)
+    spec = open_dataset(dataset_dir, topic)  # a ROS bag: every message of the topic, no thinning
     if spec.modality != extra["modality"]:
         raise DatasetError(f"the model was trained on {extra['modality']} data, this dataset is {spec.modality}",
                            where=dataset_dir)
