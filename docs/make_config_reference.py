@@ -51,6 +51,14 @@ SECTION_INTRO = {
                 "sequence). They replace the train epochs with one describe stage; expand, verify, export and "
                 "evaluate run as for the learned variants. Their *a change reruns* column is planned with that "
                 "variant.",
+    "consistency": "After the last merge (runs with expand enabled): the verified loop closures and the "
+                   "odometry (the dataset's own, else the chained registrations of consecutive frames from "
+                   "calibrate) in one GTSAM pose graph, solved robustly (GNC, optionally after PCM); planar "
+                   "(Pose2) for 2D laser and panoramas, 6-DoF for 3D LiDAR; panorama closures constrain the "
+                   "heading only. Closures it rejects keep their row in edges.parquet with `consistent = "
+                   "false` and leave loop_closures.g2o and the DeepMapping2 arrays unless `keep_rejected`; "
+                   "export writes poses_odometry / poses_optimized (KITTI .txt, TUM .tum). Measured in "
+                   "`bench/bench_consistency.py`.",
     "export": "The SLAM-ready files in RUN/export (see docs/formats.md).",
     "evaluate": "Metrics against ground-truth poses (only when the dataset has them): recall@k, heading "
                 "diversity, edge precision.",

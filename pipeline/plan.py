@@ -1,6 +1,7 @@
 """The stage graph of one run: which nodes exist, their config slices and upstream artifacts.
 
-ingest -> temporal -> [calibrate] -> per epoch: train -> (expand -> verify -> merge) -> export -> evaluate
+ingest -> temporal -> [calibrate] -> per epoch: train -> (expand -> verify -> merge) -> [consistency] -> export
+-> evaluate
 
 A training-free baseline (scancontext, vlad) has one describe node in place of the epochs: its descriptors
 do not change with the labels, so one expand -> verify -> merge pass is all there is to do.
@@ -18,7 +19,7 @@ from pipeline.config import config_slice
 from schemas.errors import ConfigError, DatasetError
 from pipeline.runner import Node
 from schemas.config import BASELINE_KEY_PREFIX, TRAINING_FREE, PipelineConfig
-from stages import calibrate, describe, evaluate, expand, export, ingest, merge, temporal, train, verify
+from stages import calibrate, consistency, describe, evaluate, expand, export, ingest, merge, temporal, train, verify
 
 
 # keys that change how work is split, never its result: kept out of cache keys
@@ -84,8 +85,11 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
                                               "calibration": "calibrate"}, epoch=e, resumable=True))
             nodes.append(_node(merge, conf, {"labels": labels, "verified": nodes[-1].id}, epoch=e))
             labels = nodes[-1].id
-    nodes.append(_node(export, conf, {"frames": "ingest", "model": model, "labels": labels},
-                       publish={"export": "export", "model": "model"}))
+    export_deps = {"frames": "ingest", "model": model, "labels": labels}
+    if conf.expand.enabled and conf.consistency.enabled:  # verified closures against the odometry
+        nodes.append(_node(consistency, conf, {"frames": "ingest", "calibration": "calibrate", "labels": labels}))
+        export_deps["consistency"] = nodes[-1].id
+    nodes.append(_node(export, conf, export_deps, publish={"export": "export", "model": "model"}))
     if has_poses:
         deps = {"frames": "ingest", "export": "export", **{f"epoch{i + 1}": m for i, m in enumerate(epochs)}}
         nodes.append(_node(evaluate, conf, deps, extra={"variant": conf.run.variant}, publish={"": "report"}))

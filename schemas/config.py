@@ -131,6 +131,25 @@ class BaselineConfig(Section):
     vlad_kmeans_iterations: int = Field(20, ge=1, description="vlad: k-means iterations")
 
 
+class ConsistencyConfig(Section):
+    enabled: bool = Field(True, description="check the verified loop closures against the odometry in a robust "
+                          "pose graph (runs with expand enabled); rejected ones get edges.consistent = false")
+    method: Literal["gnc", "pcm+gnc", "pcm", "none"] = Field(
+        "gnc", description="gnc = GTSAM graduated non-convexity (truncated least squares); pcm+gnc = pairwise "
+        "consistency (PCM, largest consistent set) first; pcm = PCM alone; none = keep all, plain least squares")
+    odometry: Literal["auto", "dataset", "registrations"] = Field(
+        "auto", description="auto = the dataset's own odometry when it has one (CARMEN, odometry.txt, ROS "
+        "bags), else the chained registrations of consecutive frames (calibrate)")
+    odom_sigma_t: float = Field(0.05, gt=0, description="metres; odometry noise per frame step")
+    odom_sigma_r: float = Field(0.01, gt=0, description="radians; odometry heading noise per frame step")
+    odom_bias_r: float = Field(0.002, ge=0, description="radians per step of systematic heading drift PCM allows")
+    closure_sigma_t: float = Field(0.2, gt=0, description="metres; loop-closure translation noise")
+    closure_sigma_r: float = Field(0.05, gt=0, description="radians; loop-closure rotation noise")
+    probability: float = Field(0.99, gt=0, lt=1, description="chi-square inlier bound of GNC and PCM")
+    keep_rejected: bool = Field(False, description="also write closures judged inconsistent into "
+                                "loop_closures.g2o and the DeepMapping2 arrays")
+
+
 class ExportConfig(Section):
     group_size: int = Field(8, ge=2, description="G: DeepMapping2 group size (column 0 = the frame)")
     information_scale: float = Field(100.0, gt=0, description="g2o information = scale * verification score")
@@ -151,6 +170,7 @@ class PipelineConfig(Section):
     expand: ExpandConfig = ExpandConfig()
     verify: VerifyConfig = VerifyConfig()
     baseline: BaselineConfig = BaselineConfig()
+    consistency: ConsistencyConfig = ConsistencyConfig()
     export: ExportConfig = ExportConfig()
     evaluate: EvaluateConfig = EvaluateConfig()
 

@@ -13,14 +13,15 @@ import pyarrow.parquet as pq
 from stages.learning.labels import csr_pairs, load_labels
 from stages.retrieval.neighbours import feature_candidates, pair_distances
 
-VERSION = 1
-SECTIONS = ("export", "expand", "temporal", "ingest")
+VERSION = 2  # 2: edges.consistent; rejected closures left out of g2o / DeepMapping2; trajectory files
+SECTIONS = ("export", "expand", "temporal", "ingest", "consistency")
 FORMATS = ("parquet", "graphml", "g2o", "deepmapping2")
 
 
-def build_edges(n: int, descriptors: np.ndarray, sets: dict, decisions: pa.Table, expand: dict) -> pa.Table:
+def build_edges(n: int, descriptors: np.ndarray, sets: dict, decisions: pa.Table, expand: dict,
+                closures: pa.Table | None = None) -> pa.Table:
     """One row per undirected pair: temporal, verified, and retrieved (final-model neighbour under tau_i,
-    never verified)."""
+    never verified). `closures` (the consistency stage's verdicts) fills `consistent` of verified rows."""
     from stages.io.formats import edges_schema
 
     schema = edges_schema()
@@ -46,7 +47,8 @@ def build_edges(n: int, descriptors: np.ndarray, sets: dict, decisions: pa.Table
                 "score": accepted.column("score"), "rmse": accepted.column("rmse"),
                 "inliers": pa.array(np.where(accepted.column("inliers").to_numpy() < 0, None,
                                              accepted.column("inliers").to_numpy()).tolist(), pa.int32()),
-                "epoch": accepted.column("epoch"), "relative_pose": accepted.column("relative_pose")}),
+                "epoch": accepted.column("epoch"), "relative_pose": accepted.column("relative_pose"),
+                "consistent": _verdicts(n, v_src, v_dst, closures)}),
             ("retrieved", found["src"], found["dst"], {})):
         m = len(src)
         columns = {"src": pa.array(src, pa.int64()), "dst": pa.array(dst, pa.int64()),
@@ -58,6 +60,15 @@ def build_edges(n: int, descriptors: np.ndarray, sets: dict, decisions: pa.Table
         parts.append(pa.table({f.name: columns[f.name] for f in schema}).cast(schema))
     table = pa.concat_tables(parts)
     return table.sort_by([("src", "ascending"), ("dst", "ascending")])
+
+
+def _verdicts(n: int, src: np.ndarray, dst: np.ndarray, closures: pa.Table | None) -> pa.Array:
+    """consistent per verified pair (null without a consistency stage, or for a pair it did not judge)."""
+    if closures is None:
+        return pa.nulls(len(src), pa.bool_())
+    codes = closures.column("src").to_numpy() * n + closures.column("dst").to_numpy()
+    verdict = dict(zip(codes.tolist(), closures.column("consistent").to_pylist()))
+    return pa.array([verdict.get(int(a) * n + int(b)) for a, b in zip(src, dst)], pa.bool_())
 
 
 def table_metadata(conf: dict, n: int, modality: str, version: str) -> dict[str, str]:
@@ -74,6 +85,9 @@ def write_formats(export_dir: Path, formats: tuple[str, ...], frames: pa.Table, 
 
     n = frames.num_rows
     verified = edges.filter(pa.compute.equal(edges.column("kind"), "verified"))
+    if not conf.get("consistency", {}).get("keep_rejected", False):  # closures judged inconsistent stay out
+        verified = verified.filter(pa.compute.invert(pa.compute.fill_null(
+            pa.compute.equal(verified.column("consistent"), False), False)))
     pairs = np.stack([verified.column("src").to_numpy(), verified.column("dst").to_numpy()], axis=1).reshape(-1, 2)
     transforms = np.array(verified.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     if "parquet" in formats:
@@ -104,12 +118,17 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     frames = pq.read_table(frames_dir / "frames.parquet")
     descriptors = load_descriptors(inputs["model"])
     sets, decisions = load_labels(inputs["labels"])
-    edges = build_edges(frames.num_rows, descriptors, sets, decisions, conf["expand"])
+    closures = None
+    if "consistency" in inputs:
+        closures = pq.read_table(inputs["consistency"] / "closures.parquet")
+    edges = build_edges(frames.num_rows, descriptors, sets, decisions, conf["expand"], closures)
     poses = np.load(frames_dir / "poses.npy") if (frames_dir / "poses.npy").is_file() else None
     export_dir = out / "export"
     export_dir.mkdir()
     write_formats(export_dir, FORMATS, frames, edges, poses, meta, conf, env.version)
     np.save(export_dir / "descriptors.npy", np.asarray(getattr(descriptors, "vectors", descriptors), np.float32))
+    if "consistency" in inputs:
+        write_trajectories(export_dir, inputs["consistency"], frames)
     if poses is not None:  # the initial trajectory behind the g2o vertices, for `export --format g2o`
         np.save(export_dir / "trajectory.npy", poses)
     # the trained network plus what is needed to preprocess a new sequence the same way
@@ -128,6 +147,17 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         save_model(model_dir, model, extra)
     kinds = edges.column("kind").to_numpy(zero_copy_only=False)
     return {"edges": edges.num_rows, **{k: int((kinds == k).sum()) for k in ("temporal", "verified", "retrieved")}}
+
+
+def write_trajectories(export_dir: Path, consistency_dir: Path, frames: pa.Table) -> None:
+    """poses_odometry / poses_optimized as KITTI (.txt) and TUM (.tum) files, in the first frame's coordinates."""
+    from stages.io.trajectory import frame_times, write_kitti, write_tum
+
+    times = frame_times(frames.column("timestamp").to_pylist(), frames.num_rows)
+    for name in ("odometry", "optimized"):
+        poses = np.load(consistency_dir / f"{name}.npy")
+        write_kitti(export_dir / f"poses_{name}.txt", poses)
+        write_tum(export_dir / f"poses_{name}.tum", poses, times)
 
 
 def _rebuild(train_dir: Path):
@@ -154,7 +184,8 @@ def rewrite(run_dir: Path, fmt: str, version: str) -> list[Path]:
     edges = read_table(export_dir / "edges.parquet", edges_schema())
     frames = read_table(export_dir / "frames.parquet", frames_schema())
     run_info = json.loads((run_dir / "run.json").read_text())
-    conf = {section: run_info["config"][section] for section in SECTIONS}  # what the export stage hashed
+    # what the export stage hashed (a run from before the consistency stage has no such section)
+    conf = {section: run_info["config"].get(section, {}) for section in SECTIONS}
     meta = {"modality": run_info["modality"]}
     trajectory = export_dir / "trajectory.npy"
     poses = np.load(trajectory) if trajectory.is_file() else None

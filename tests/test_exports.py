@@ -77,9 +77,11 @@ def assert_same_table(actual: pa.Table, expected: pa.Table) -> None:
 
 
 def verified_rows(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(pairs (E, 2), relative poses (E, 4, 4)) of the verified edges in edges.parquet."""
+    """(pairs (E, 2), relative poses (E, 4, 4)) of the verified edges in edges.parquet that g2o and DeepMapping2
+    carry: those the consistency stage did not reject."""
     edges = pq.read_table(run_dir / "export" / "edges.parquet")
     verified = edges.filter(pc.equal(edges.column("kind"), "verified"))
+    verified = verified.filter(pc.invert(pc.fill_null(pc.equal(verified.column("consistent"), False), False)))
     pairs = np.stack([verified.column("src").to_numpy(), verified.column("dst").to_numpy()], axis=1)
     poses = np.array(verified.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     return pairs.reshape(-1, 2), poses

@@ -42,6 +42,7 @@ def sample_tables():
         "inliers": pa.array([None, None, 120], pa.int32()),
         "epoch": pa.array([None, None, 2], pa.int32()),
         "relative_pose": pa.array([None, None, T[0].ravel().tolist()], pa.list_(pa.float64(), 16)),
+        "consistent": pa.array([None, None, True], pa.bool_()),
     }, schema=edges_schema())
     return frames, edges, T[0]
 

@@ -1,4 +1,8 @@
-"""CARMEN 2D laser logs: DATASET/*.log[.gz] (or DATASET is one such file), one frame per FLASER message."""
+"""CARMEN 2D laser logs: DATASET/*.log[.gz] (or DATASET is one such file), one frame per FLASER message.
+
+FLASER n r1 .. rn x y theta odom_x odom_y odom_theta timestamp [host logger_timestamp]: x y theta is the
+(corrected) laser pose, used as ground truth; odom_x odom_y odom_theta the robot's odometry (DatasetSpec.odometry).
+"""
 from __future__ import annotations
 
 import gzip
@@ -29,18 +33,19 @@ def carmen_stem(name: str) -> str:
 
 
 def open_carmen(root: Path, logs: list[Path], name: str, sensor: dict, side: list[str]) -> DatasetSpec:
-    frames, points, poses, stamps = [], [], [], []
+    frames, points, poses, odometry, stamps = [], [], [], [], []
     for run, path in enumerate(logs):
         scans = _parse_carmen_log(path)
         rel = path.relative_to(root).as_posix()
-        for k, (pts, pose, stamp) in enumerate(scans):
+        for k, (pts, pose, odom, stamp) in enumerate(scans):
             frames.append(FrameRecord(source=f"{rel}#{k}", run=run))
             points.append(pts)
             poses.append(pose)
+            odometry.append(odom)
             stamps.append(stamp)
     return DatasetSpec(root=root, name=name, modality="lidar", layout="carmen", frames=frames,
                        poses=np.stack(poses), timestamps=np.asarray(stamps, dtype=np.float64),
-                       inline_points=points, side_files=side, sensor=sensor)
+                       inline_points=points, side_files=side, sensor=sensor, odometry=np.stack(odometry))
 
 
 def _carmen_text(path: Path) -> str:
@@ -55,9 +60,14 @@ def _carmen_text(path: Path) -> str:
         raise DatasetError(f"not a text log (byte {e.start})", where=path) from None
 
 
-def _parse_carmen_log(path: Path) -> list[tuple[np.ndarray, np.ndarray, float]]:
-    """Each FLASER line -> (points (M,3) float32, pose 4x4, timestamp)."""
-    raw_scans = []  # (ranges, x, y, theta, timestamp)
+def _planar_pose(x: float, y: float, theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
+
+
+def _parse_carmen_log(path: Path) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]:
+    """Each FLASER line -> (points (M,3) float32, pose 4x4, odometry pose 4x4, timestamp)."""
+    raw_scans = []  # (ranges, x, y, theta, odom x y theta, timestamp)
     for lineno, line in enumerate(_carmen_text(path).splitlines(), start=1):
         tok = line.split()
         if not tok or tok[0] != "FLASER":
@@ -78,19 +88,17 @@ def _parse_carmen_log(path: Path) -> list[tuple[np.ndarray, np.ndarray, float]]:
             raise DatasetError("FLASER: not a number", where=where) from None
         if not np.all(np.isfinite(vals)):
             raise DatasetError("FLASER: NaN or infinite value", where=where)
-        raw_scans.append((vals[:n], vals[n], vals[n + 1], vals[n + 2], float(vals[n + 6])))
+        raw_scans.append((vals[:n], vals[n], vals[n + 1], vals[n + 2], vals[n + 3:n + 6], float(vals[n + 6])))
     if not raw_scans:
         raise DatasetError("no FLASER laser scans in log", where=path)
     log_max = max(float(r.max()) for r, *_ in raw_scans)
     no_return = min(CARMEN_MAX_FRACTION * log_max, CARMEN_NO_RETURN_RANGE)
     out = []
-    for ranges, x, y, theta, stamp in raw_scans:
+    for ranges, x, y, theta, odom, stamp in raw_scans:
         n = len(ranges)
         angles = np.linspace(-math.pi / 2, math.pi / 2, n) if n > 1 else np.zeros(1)
         keep = (ranges > 0) & (ranges < no_return)
         r, a = ranges[keep], angles[keep]
         pts = np.stack([r * np.cos(a), r * np.sin(a), np.zeros_like(r)], axis=1).astype(np.float32)
-        c, s = math.cos(theta), math.sin(theta)
-        pose = np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
-        out.append((pts, pose, stamp))
+        out.append((pts, _planar_pose(x, y, theta), _planar_pose(*odom), stamp))
     return out

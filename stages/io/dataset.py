@@ -28,8 +28,8 @@ from stages.io.rosbag import bag_manifest, is_bag_path, load_bag_frame, open_ros
 from stages.io.spec import MODALITIES, TOML_NAME, DatasetSpec, FrameRecord
 
 TOML_TABLES = ("dataset", "sensor")
-TOML_DATASET_KEYS = ("name", "modality", "scans", "images", "poses", "timestamps")
-TOML_PATH_KEYS = ("scans", "images", "poses", "timestamps")
+TOML_DATASET_KEYS = ("name", "modality", "scans", "images", "poses", "timestamps", "odometry")
+TOML_PATH_KEYS = ("scans", "images", "poses", "timestamps", "odometry")
 
 __all__ = ["DatasetSpec", "FrameRecord", "input_manifest", "load_frame", "open_dataset"]
 

@@ -35,6 +35,8 @@ def edges_schema() -> pa.Schema:
         pa.field("epoch", pa.int32()),  # epoch the edge was found
         # row-major 4x4 mapping dst points into src's frame
         pa.field("relative_pose", pa.list_(pa.float64(), 16)),
+        # verified: agrees with the odometry and the other closures (consistency stage); else null
+        pa.field("consistent", pa.bool_()),
     ])
 
 
@@ -131,7 +133,7 @@ def write_graphml(path, frames: pa.Table, edges: pa.Table) -> None:
 
     Nodes: id = frame index, attributes source, run and, when known, timestamp, gt_x, gt_y, gt_z,
     gt_yaw (GraphML has no null: unknown values are left out). Edges: kind and, when known,
-    feature_distance, score, rmse, inliers, epoch and the relative pose as x, y, z, roll, pitch, yaw
+    feature_distance, score, rmse, inliers, epoch, consistent and the relative pose as x, y, z, roll, pitch, yaw
     (ZYX, dst in src's frame). Parallel edges (same pair, several kinds) are kept.
     """
     import networkx as nx
@@ -159,6 +161,7 @@ def write_graphml(path, frames: pa.Table, edges: pa.Table) -> None:
         "rmse": (_column(edges, "rmse"), float),
         "inliers": (_column(edges, "inliers"), int),
         "epoch": (_column(edges, "epoch"), int),
+        "consistent": (_column(edges, "consistent"), bool),
     }
     for axis, name in enumerate(("x", "y", "z", "roll", "pitch", "yaw")):
         edge_cols[name] = (np.where(has_pose, xyzrpy[:, axis], np.nan), float)

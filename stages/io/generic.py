@@ -1,5 +1,6 @@
 """The generic layout: DATASET/[dataset.toml] scans/*.bin|npy|pcd|ply or images/*.png|jpg, [poses.txt],
-[timestamps.txt]; run subfolders hold several runs of one place."""
+[timestamps.txt], [odometry.txt] (the sensor's own odometry, KITTI format like poses.txt, not ground truth);
+run subfolders hold several runs of one place."""
 from __future__ import annotations
 
 import logging
@@ -35,9 +36,10 @@ def open_generic(root: Path, name: str, modality: str | None, table: dict, senso
 
     poses = _optional_side_file(root, table, "poses", read_pose_lines, n, side, toml_path)
     timestamps = _optional_side_file(root, table, "timestamps", read_timestamps, n, side, toml_path)
+    odometry = _optional_side_file(root, table, "odometry", read_pose_lines, n, side, toml_path)
     return DatasetSpec(root=root, name=name, modality=modality, layout="generic", frames=frames,
                        poses=poses, timestamps=timestamps, inline_points=None, side_files=side,
-                       sensor=sensor)
+                       sensor=sensor, odometry=odometry)
 
 
 def _optional_side_file(root: Path, table: dict, key: str, read, n: int, side: list[str], toml_path: Path):

@@ -31,4 +31,5 @@ class DatasetSpec:
     # Side files (poses, timestamps, calib, dataset.toml), relative to root: part of the input manifest.
     side_files: list[str] = field(default_factory=list)
     sensor: dict = field(default_factory=dict)  # the free-form [sensor] table of dataset.toml
-    odometry: np.ndarray | None = None  # (N,4,4) float64 the dataset's own odometry (ROS bags), not ground truth
+    # (N,4,4) float64 the dataset's own odometry (ROS bags, CARMEN FLASER odom, generic odometry.txt), not ground truth
+    odometry: np.ndarray | None = None

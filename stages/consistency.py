@@ -1,0 +1,102 @@
+"""Consistency: the verified loop closures against the motion between them, in one robust pose graph.
+
+Odometry is the dataset's own (CARMEN FLASER odometry, a generic layout's odometry.txt, a ROS bag's
+nav_msgs/Odometry) or, without it, the chained registrations of consecutive frames that calibrate computed
+(frame i from the nearest earlier frame whose registration succeeded). The graph (stages.geometry.posegraph)
+is planar (Pose2) for 2D laser scans and panoramas, 6-DoF (Pose3) for 3D LiDAR; panorama closures carry no
+metric translation and constrain the heading only. Writes per closure consistent true / false and the
+odometry and optimised trajectories; export applies them."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from schemas.errors import ConfigError
+from stages.geometry.posegraph import Noise, ate_rigid, chain_odometry, check_closures, relative_to_first
+from stages.learning.labels import load_labels
+
+VERSION = 1
+SECTIONS = ("consistency",)
+PLANAR_Z_TOLERANCE = 1e-3  # metres of z spread below which verification clouds count as 2D scans
+CLOSURES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("consistent", pa.bool_()),
+                             ("pcm_kept", pa.bool_()), ("gnc_weight", pa.float64())])
+
+
+def planar_scans(frames_dir: Path) -> bool:
+    """All verification points at one height: a 2D laser (x, y, yaw are all there is to estimate)."""
+    path = frames_dir / "verify_xyz.f32"
+    if not path.is_file() or path.stat().st_size == 0:
+        return False
+    z = np.memmap(path, dtype=np.float32, mode="r").reshape(-1, 3)[:, 2]
+    return float(z.max() - z.min()) < PLANAR_Z_TOLERANCE
+
+
+def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: np.ndarray
+                ) -> tuple[np.ndarray, str, np.ndarray]:
+    """(poses (N,4,4) in the first frame's coordinates, source name, (N,) frames without a registration)."""
+    n = len(runs)
+    dataset_file = frames_dir / "odometry.npy"
+    if choice in ("auto", "dataset") and dataset_file.is_file():
+        return relative_to_first(np.load(dataset_file)), "dataset", np.zeros(n, dtype=bool)
+    if choice == "dataset":
+        raise ConfigError("consistency.odometry = \"dataset\" but the dataset has no odometry (CARMEN odometry, "
+                          "odometry.txt or a ROS bag's odometry topic)", where="consistency.odometry")
+    if calibration is None or not (calibration / "temporal_checks.parquet").is_file():
+        raise ConfigError("no odometry: the dataset has none and calibrate did not register consecutive frames",
+                          where="consistency.odometry")
+    checks = pq.read_table(calibration / "temporal_checks.parquet")
+    rel = np.array(checks.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    poses, gaps = chain_odometry(n, checks.column("src").to_numpy(), checks.column("dst").to_numpy(), rel,
+                                 checks.column("ok").to_numpy(zero_copy_only=False), runs=runs,
+                                 max_gap=n)  # calibrate registered pairs up to temporal.window apart
+    return poses, "registrations", gaps
+
+
+def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
+    cfg = conf["consistency"]
+    frames_dir = inputs["frames"]
+    meta = json.loads((frames_dir / "meta.json").read_text())
+    frames = pq.read_table(frames_dir / "frames.parquet")
+    runs = frames.column("run").to_numpy().astype(np.int64)
+    odometry, source, gaps = odometry_of(cfg["odometry"], frames_dir, inputs.get("calibration"), runs)
+    _, decisions = load_labels(inputs["labels"])
+    accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
+    src = accepted.column("src").to_numpy().astype(np.int64)
+    dst = accepted.column("dst").to_numpy().astype(np.int64)
+    rel = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    panorama = meta["modality"] == "panorama"
+    dof = 3 if panorama or planar_scans(frames_dir) else 6
+    noise = Noise(odom_t=cfg["odom_sigma_t"], odom_r=cfg["odom_sigma_r"], closure_t=cfg["closure_sigma_t"],
+                  closure_r=cfg["closure_sigma_r"], odom_bias_r=cfg["odom_bias_r"])
+    result = check_closures(odometry, src, dst, rel, noise=noise, dof=dof, method=cfg["method"],
+                            rotation_only=np.full(len(src), panorama), probability=cfg["probability"],
+                            runs=runs, weak_steps=gaps[1:])
+    pq.write_table(pa.table({"src": src, "dst": dst, "consistent": result.consistent, "pcm_kept": result.pcm_kept,
+                             "gnc_weight": result.gnc_weight}, schema=CLOSURES_SCHEMA), out / "closures.parquet")
+    np.save(out / "odometry.npy", odometry)
+    np.save(out / "optimized.npy", relative_to_first(result.poses))
+    summary = {"odometry": source, "dof": dof, "frames_without_registration": int(gaps.sum()),
+               "closures": int(len(src)), "consistent": int(result.consistent.sum()),
+               "rejected": int((~result.consistent).sum()), "method": cfg["method"],
+               "seconds": {k: round(v, 3) for k, v in result.seconds.items()}}
+    if panorama:
+        env.log.info("consistency: panorama closures constrain the heading only (no metric translation)")
+    if source == "registrations" and gaps.any():
+        env.log.warning("consistency: %d of %d frames have no successful registration to an earlier frame; "
+                        "the odometry repeats the previous pose there", int(gaps.sum()), len(gaps))
+    gt_file = frames_dir / "poses.npy"
+    if gt_file.is_file():  # with ground truth: how far each trajectory is from it (rigid alignment, no scale)
+        gt = np.load(gt_file)
+        summary["ate_odometry_m"] = round(ate_rigid(odometry, gt), 4)
+        summary["ate_optimized_m"] = round(ate_rigid(result.poses, gt), 4)
+        if source == "dataset" and np.allclose(relative_to_first(gt), odometry, atol=1e-6):
+            summary["odometry_equals_ground_truth"] = True
+            env.log.warning("consistency: the dataset's odometry is its ground-truth trajectory (a corrected "
+                            "log?): the check is only as independent as that")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
