@@ -1,6 +1,11 @@
 """Quality ablation: sptm, sptm+a, sptm+f, tfvpr, supervised and the modality's training-free baseline
 (scancontext for LiDAR and 2D laser, vlad for panoramas) on simulated LiDAR (opposite-direction revisits),
-simulated panoramas and the real CARMEN log (2D laser, real revisits; skipped when ../shared/data is absent)."""
+simulated panoramas and the real CARMEN log (2D laser, real revisits; skipped when ../shared/data is absent).
+
+Drives that look like real ones (`kitti00:N`, `kitti05:N`: simulated LiDAR along the real KITTI odometry
+trajectories resampled to N frames; `reverse:N`: out and back on the other lane, every revisit in the opposite
+direction), with parked cars, pedestrians, bins and a few poles changing between visits, range noise and a
+little beam miscalibration (stages/sim/street.py, track.py). Deterministic from the seed (0)."""
 from __future__ import annotations
 
 import argparse
@@ -14,7 +19,9 @@ from bench.bench_scaling import simulated  # noqa: E402
 from bench.common import RESULTS, ROOT, run_cli, save  # noqa: E402
 
 VARIANTS = ("sptm", "sptm+a", "sptm+f", "tfvpr", "supervised", "baseline")
-BASELINES = {"lidar": "scancontext", "carmen": "scancontext", "panorama": "vlad"}  # "baseline" per dataset
+BASELINES = {"lidar": "scancontext", "carmen": "scancontext", "panorama": "vlad", "kitti00": "scancontext",
+             "kitti05": "scancontext", "reverse": "scancontext"}  # "baseline" per dataset
+KITTI = ROOT.parent / "shared" / "data" / "kitti_trajectories"
 # beside the defaults, on the short LiDAR sequence: longer training, and the yaw-invariant pooling of
 # PointNetVLAD (net.yaw_orbit = 4); (variant, label, extra CLI arguments)
 EXTRA = {"lidar": [("sptm", "10 epochs", ["--epochs", "10"]), ("tfvpr", "10 epochs", ["--epochs", "10"]),
@@ -34,7 +41,26 @@ def dataset(spec: str) -> Path | None:
         if not link.exists():
             link.symlink_to(CARMEN)  # read in place, never copied
         return folder
+    if kind in ("kitti00", "kitti05", "reverse"):
+        return route_drive(kind, int(size))
     return simulated(int(size), kind)
+
+
+def route_drive(kind: str, n: int, seed: int = 0) -> Path | None:
+    """A simulated drive along a real KITTI trajectory, or the out-and-back reverse case (written once)."""
+    from stages.sim.dataset import simulate_route_dataset
+
+    data = ROOT / "runs" / "bench-data" / f"{kind}-{n}-seed{seed}"
+    if (data / "done").is_file():
+        return data
+    trajectory = KITTI / f"{kind[5:]}.txt" if kind.startswith("kitti") else None
+    if trajectory is not None and not trajectory.is_file():
+        return None
+    if data.exists():
+        shutil.rmtree(data)
+    simulate_route_dataset(data, "kitti" if trajectory else "reverse", n, seed, trajectory=trajectory)
+    (data / "done").write_text("")
+    return data
 
 
 def resolve(variant: str, spec: str) -> str:

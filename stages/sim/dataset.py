@@ -99,3 +99,62 @@ def simulate_dataset(out_dir: Path, modality: str, n_frames: int, seed: int, *, 
         raise DatasetError(f"cannot write the dataset: {exc.strerror or exc}", where=getattr(exc, "filename", None)
                            or out_dir) from exc
     return out_dir
+
+
+ROUTE_BLOCK_FRAMES = 120  # frames sharing one state of the changing objects (a visit ~ one block)
+
+
+def simulate_route_dataset(out_dir: Path, route: str, n_frames: int, seed: int, *, trajectory: Path | None = None,
+                           lidar_beams: int = 32, lidar_azimuth_steps: int = 720,
+                           progress: Callable | None = None) -> Path:
+    """A simulated LiDAR drive that looks like a real one, as a dataset folder (generic layout).
+
+    route = "kitti": along the KITTI trajectory file `trajectory` (resampled to n_frames); "reverse": out and
+    back on the other lane (every revisit in the opposite direction). The town is built around the route;
+    between blocks of ROUTE_BLOCK_FRAMES frames parked cars, pedestrians, bins and a few lamp posts change;
+    ranges get 3 cm noise, and each beam a small fixed miscalibration (elevation 0.1 deg, range 2 cm rms)."""
+    from stages.sim.street import StreetTown
+    from stages.sim.track import kitti_route, reverse_route
+
+    out_dir = Path(out_dir)
+    if route == "kitti":
+        if trajectory is None:
+            raise PipelineError("route 'kitti' needs a trajectory file", where="trajectory")
+        plan = kitti_route(Path(trajectory), int(n_frames), seed)
+    elif route == "reverse":
+        plan = reverse_route(int(n_frames), seed)
+    else:
+        raise PipelineError(f"unknown route {route!r}; expected 'kitti' or 'reverse'", where="route")
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise DatasetError("output folder exists and is not empty; refusing to overwrite", where=out_dir)
+    (out_dir / "scans").mkdir(parents=True, exist_ok=True)
+    town = StreetTown(plan.roads, plan.half_widths, seed)
+    rng = np.random.default_rng([int(seed), 0xBEA4])
+    el_error = rng.normal(0.0, 0.1, int(lidar_beams))
+    range_bias = rng.normal(0.0, 0.02, int(lidar_beams))
+    el_range = (-25.0, 3.0)
+    name = f"sim-{route}{'-' + Path(trajectory).stem if trajectory else ''}-seed{int(seed)}-n{int(n_frames)}"
+    sensor = {"simulated": True, "seed": int(seed), "route": route, "type": "multi-beam lidar",
+              "beams": int(lidar_beams), "azimuth_steps": int(lidar_azimuth_steps), "fov_horizontal_deg": 360.0,
+              "fov_vertical_deg": list(el_range), "max_range_m": 80.0, "range_noise_m": 0.03, "dropout": 0.05,
+              "beam_elevation_error_deg_rms": 0.1, "beam_range_bias_m_rms": 0.02,
+              "changes_every_frames": ROUTE_BLOCK_FRAMES}
+    (out_dir / "dataset.toml").write_text(_toml({"dataset": {"name": name, "modality": "lidar"}, "sensor": sensor}))
+    with open(out_dir / "poses.txt", "w") as fh:
+        for P in plan.poses:
+            fh.write(" ".join(f"{v:.9e}" for v in P[:3, :].reshape(-1)) + "\n")
+    with open(out_dir / "timestamps.txt", "w") as fh:
+        fh.writelines(f"{i * FRAME_PERIOD_S:.6f}\n" for i in range(len(plan.poses)))
+    frames = range(len(plan.poses))
+    if progress is not None:
+        frames = progress(frames, total=len(plan.poses), desc=f"simulate {route}")
+    world, block = None, -1
+    for i in frames:
+        if i // ROUTE_BLOCK_FRAMES != block:
+            block = i // ROUTE_BLOCK_FRAMES
+            world = town.world(block)
+        pts = render_lidar(world, plan.poses[i], beams=lidar_beams, azimuth_steps=lidar_azimuth_steps,
+                           elevation_deg=el_range, range_noise_m=0.03, seed=int(seed) * 1_000_003 + i,
+                           beam_elevation_error_deg=el_error, beam_range_bias_m=range_bias)
+        pts.astype("<f4").tofile(out_dir / "scans" / f"{i:06d}.bin")
+    return out_dir

@@ -218,15 +218,27 @@ def _check_pose(pose4x4) -> np.ndarray:
 
 def render_lidar(world: World, pose4x4, *, beams: int = 32, azimuth_steps: int = 720,
                  elevation_deg: tuple[float, float] = (-25.0, 3.0), max_range_m: float = 80.0,
-                 range_noise_m: float = 0.02, dropout: float = 0.05, seed: int = 0) -> np.ndarray:
+                 range_noise_m: float = 0.02, dropout: float = 0.05, seed: int = 0,
+                 beam_elevation_error_deg=None, beam_range_bias_m=None) -> np.ndarray:
     """A 360 deg multi-beam scan from the sensor pose: (M, 4) float32 (x, y, z, intensity), sensor frame.
 
     Misses (sky) and returns beyond max_range_m give no point; `dropout` of the returns are dropped at
-    random; ranges get Gaussian noise. Noise is a function of `seed` only (pass a per-frame seed)."""
+    random; ranges get Gaussian noise. Noise is a function of `seed` only (pass a per-frame seed).
+    Beam miscalibration (per beam, top beam first): the ray really leaves `beam_elevation_error_deg` off
+    its nominal elevation and its range reads `beam_range_bias_m` long, while the point is reported
+    along the nominal direction."""
     pose = _check_pose(pose4x4)
     d_sensor = _lidar_directions(int(beams), int(azimuth_steps), float(elevation_deg[0]), float(elevation_deg[1]))
+    d_true = d_sensor
+    if beam_elevation_error_deg is not None:
+        el = np.deg2rad(np.linspace(elevation_deg[1], elevation_deg[0], int(beams))
+                        + np.asarray(beam_elevation_error_deg, dtype=np.float64))
+        az = 2.0 * np.pi * np.arange(int(azimuth_steps)) / int(azimuth_steps)
+        el_g, az_g = np.meshgrid(el, az, indexing="ij")
+        d_true = np.stack([np.cos(el_g) * np.cos(az_g), np.cos(el_g) * np.sin(az_g), np.sin(el_g)],
+                          axis=-1).reshape(-1, 3)
     R, origin = pose[:3, :3], pose[:3, 3]
-    d_world = _rotate(d_sensor, R)
+    d_world = _rotate(d_true, R)
     hit = _cast(world, origin, d_world)
     t = hit["t_hit"].astype(np.float64)
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x1DA2])
@@ -242,6 +254,8 @@ def render_lidar(world: World, pose4x4, *, beams: int = 32, azimuth_steps: int =
     intensity = world.object_reflectivity[obj] * (0.4 + 0.6 * lum) * (0.35 + 0.65 * cos_inc)
     intensity = np.clip(intensity + rng.normal(0.0, 0.01, idx.size), 0.0, 1.0)
     r_noisy = t_k + rng.normal(0.0, range_noise_m, idx.size)
+    if beam_range_bias_m is not None:
+        r_noisy = r_noisy + np.asarray(beam_range_bias_m, dtype=np.float64)[idx // int(azimuth_steps)]
     out = np.empty((idx.size, 4), dtype=np.float32)
     out[:, :3] = d_sensor[idx] * r_noisy[:, None]
     out[:, 3] = intensity
