@@ -67,13 +67,14 @@ def resolve(variant: str, spec: str) -> str:
     return BASELINES[spec.partition(":")[0]] if variant == "baseline" else variant
 
 
-def row(run_dir: Path, variant: str, seconds: float) -> dict:
+def row(run_dir: Path, variant: str, timing: dict) -> dict:
     m = json.loads((run_dir / "report" / "metrics.json").read_text())
     f = m["final"]
     return {"variant": variant, "recall@1": f["recall@1"], "recall@5": f["recall@5"], "recall@10": f["recall@10"],
             "hd_mean": f["hd_mean"], "hd_mean_diverse_gt": f["hd_mean_diverse_gt"],
             "verified_precision": m["edges"]["verified"]["precision"], "verified_edges": m["edges"]["verified"]["n_edges"],
-            "revisit_coverage": m["revisit_coverage"]["verified"]["share"], "seconds": seconds}
+            "revisit_coverage": m["revisit_coverage"]["verified"]["share"], "seconds": timing["seconds"],
+            "machine": timing["machine"]}
 
 
 def main() -> None:
@@ -104,7 +105,7 @@ def main() -> None:
             run_dir.parent.mkdir(parents=True, exist_ok=True)
             timing = run_cli("run", data, "--out", run_dir, "--variant", variant, "--quiet", *extra,
                              log=run_dir.with_suffix(".log"))
-            rows.append(row(run_dir, name, timing["seconds"]))
+            rows.append(row(run_dir, name, timing))
             print(spec, rows[-1], flush=True)
             done = {r["variant"]: r for r in tables.get(spec, [])}
             done[name] = rows[-1]

@@ -61,7 +61,9 @@ class PeakMemory:
 
 
 def run_cli(*args, log: Path | None = None) -> dict:
-    """Run `tfvpr-pipeline ARGS` in a subprocess; wall seconds and peak RSS (MB)."""
+    """Run `tfvpr-pipeline ARGS` in a subprocess; wall seconds, peak RSS (MB) and the machine (with its load)
+    at the start of this run, so every result row names the conditions it was measured under."""
+    at_start = machine()
     cmd = [sys.executable, "-m", "pipeline.cli", *map(str, args)]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     start = time.perf_counter()
@@ -72,7 +74,7 @@ def run_cli(*args, log: Path | None = None) -> dict:
     if code != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed with exit {code} (log: {log})")
     return {"seconds": round(time.perf_counter() - start, 2), "peak_rss_mb": round(peak.peak_main / 2**20, 1),
-            "peak_rss_tree_mb": round(peak.peak_tree / 2**20, 1)}
+            "peak_rss_tree_mb": round(peak.peak_tree / 2**20, 1), "machine": at_start}
 
 
 def stage_seconds(run_dir: Path) -> dict[str, float]:

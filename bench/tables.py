@@ -35,15 +35,25 @@ def machine_line(data: dict) -> str:
     return f"_{cores} cores, {m.get('cpu', 'cpu n/a')}, {m.get('date', 'date n/a')}, load {load} at start_"
 
 
+def run_on(result: dict) -> str:
+    """Where and under what load one result row was measured (rows of older runs did not record it)."""
+    m = result.get("machine")
+    if not m:
+        return "not recorded"
+    return f"{m.get('cores', m.get('cpus'))} cores, {m.get('date')}, load {m.get('load_avg_1min')}"
+
+
 def main() -> None:
     parts = []
     if (q := load("quality")):
         for spec, rows in q["tables"].items():
-            parts.append(f"### Quality: {spec}\n" + machine_line(q) + "\n\n" + table(
+            parts.append(f"### Quality: {spec}\n" + "_each row: the machine's date and load when that run started_"
+                         + "\n\n" + table(
                 ["variant", "R@1", "R@5", "R@10", "HD", "HD (diverse GT)", "verified precision", "verified edges",
-                 "revisit coverage", "seconds"],
+                 "revisit coverage", "seconds", "run on"],
                 [[r["variant"], r["recall@1"], r["recall@5"], r["recall@10"], r["hd_mean"], r["hd_mean_diverse_gt"],
-                  r["verified_precision"], r["verified_edges"], r["revisit_coverage"], r["seconds"]] for r in rows]))
+                  r["verified_precision"], r["verified_edges"], r["revisit_coverage"], r["seconds"], run_on(r)]
+                 for r in rows]))
     if (s := load("scaling")):
         parts.append("### Speed and scale (simulated LiDAR, default tfvpr)\n" + machine_line(s) + "\n\n" + table(
             ["N", "total s", "peak RSS MB", "ingest", "calibrate", "train", "expand", "verify", "export",
