@@ -204,12 +204,12 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
     return out & out.T
 
 
-def max_clique(adjacency: np.ndarray, seeds: int = 64) -> np.ndarray:
+def max_clique(adjacency: np.ndarray, seeds: int = 32) -> np.ndarray:
     """(K,) bool: a large clique of the symmetric boolean adjacency (greedy from many seeds).
 
     Exact maximum clique is NP-hard; PCM papers use heuristics for large sets too. From each of the
     `seeds` highest-degree vertices, repeatedly add the candidate with the most neighbours among the
-    remaining candidates; keep the largest clique found."""
+    remaining candidates; keep the largest clique found. O(seeds * K^2)."""
     A = np.asarray(adjacency, dtype=bool)
     k = len(A)
     if k == 0:
@@ -224,12 +224,14 @@ def max_clique(adjacency: np.ndarray, seeds: int = 64) -> np.ndarray:
         clique[seed] = True
         cand = A[seed].copy()
         cand[seed] = False
+        inner = Af[:, cand].sum(1)  # every vertex's neighbours among the candidates, kept up to date
         while cand.any():
-            inner = Af[cand] @ cand.astype(np.float32)  # neighbours among the candidates
-            pick = np.flatnonzero(cand)[int(np.argmax(inner))]
+            pick = int(np.argmax(np.where(cand, inner, -1.0)))
             clique[pick] = True
-            cand &= A[pick]
-            cand[pick] = False
+            removed = cand & ~A[pick]
+            removed[pick] = True
+            cand &= ~removed
+            inner -= Af[:, removed].sum(1)
         if clique.sum() > best.sum():
             best = clique
     return best
