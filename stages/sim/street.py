@@ -102,10 +102,17 @@ class StreetTown:
 
         s = float(rng.uniform(0, 5))
         walk = hw + rng.uniform(2.0, 3.5)  # building line: road edge + sidewalk
+        side_street = s + float(rng.uniform(20.0, 90.0))
+        street_setback = float(rng.uniform(0.0, 4.0))  # how far this side's buildings stand back, by stretches
         while s < n - 3:  # buildings, lots and parks, by stretches
+            if s >= side_street:  # a side street or a driveway: a gap in the frontage
+                s += float(rng.uniform(8.0, 14.0))
+                side_street = s + float(rng.uniform(25.0, 110.0))
+                street_setback = float(rng.uniform(0.0, 4.0))
+                continue
             w = float(rng.uniform(7.0, 20.0))
             u = rng.random()
-            setback = float(rng.uniform(0.0, 2.5)) if rng.random() < 0.6 else 0.0
+            setback = street_setback + (float(rng.uniform(0.0, 3.0)) if rng.random() < 0.5 else 0.0)
             depth = float(rng.uniform(8.0, 16.0))
             x, y, h = at(s + w / 2, walk + setback + depth / 2)
             corners = [at(s + a, walk + setback + c) for a in (0, w / 2, w) for c in (0, depth)]
@@ -137,10 +144,14 @@ class StreetTown:
                 self.lamps.append((x, y, h + math.pi / 2 * (-side), float(rng.uniform(5.0, 8.0))))
             s += float(rng.uniform(18.0, 32.0))
         s = 3.0
+        parking = float(rng.uniform(0.3, 1.0)) if rng.random() < 0.75 else 0.0  # share of curb with parking
         while s < n - 3:  # parking spaces along the curb, sidewalk spots, bins
             x, y, h = at(s, hw - 1.1)
-            if clear(np.array([x]), np.array([y]), -1.0 - 0.2):
-                self.parking.append((x, y, h))
+            if rng.random() < 0.02:
+                parking = float(rng.uniform(0.3, 1.0)) if rng.random() < 0.75 else 0.0
+            if rng.random() < parking and clear(np.array([x]), np.array([y]), -1.0 - 0.2):
+                # a resident's car stays (most visits); other spaces hold whoever parked there
+                self.parking.append((x, y, h, rng.random() < 0.4, int(rng.integers(1 << 30))))
             px, py, _h = at(s + rng.uniform(0, 6), hw + rng.uniform(0.8, 2.5))
             if clear(np.array([px]), np.array([py]), 0.5):
                 self.sidewalk.append((px, py))
@@ -162,15 +173,16 @@ class StreetTown:
         """The objects of one block of frames: parked cars, pedestrians, bins, lamp posts."""
         rng = np.random.default_rng([self.seed, 0xC4A5, int(block)])
         boxes = _Boxes()
-        occupancy = 0.45
-        for x, y, h in self.parking:
-            if rng.random() < occupancy:
-                length, width = rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9)
-                top = rng.uniform(0.95, 1.15)
+        for x, y, h, resident, car_seed in self.parking:
+            present = rng.random() < (0.85 if resident else 0.4)
+            car = np.random.default_rng([self.seed, car_seed]) if resident else rng  # a resident: the same car
+            if present:
+                length, width = car.uniform(3.8, 4.8), car.uniform(1.7, 1.9)
+                top = car.uniform(0.95, 1.15)
                 dx = rng.uniform(-0.6, 0.6)
                 cx, cy = x + dx * math.cos(h), y + dx * math.sin(h)
-                boxes.add(cx, cy, h, length, width, 0.25, top, self.car_mats[int(rng.integers(len(self.car_mats)))])
-                boxes.add(cx, cy, h, length * 0.55, width * 0.9, top, top + rng.uniform(0.45, 0.6), self.glass)
+                boxes.add(cx, cy, h, length, width, 0.25, top, self.car_mats[int(car.integers(len(self.car_mats)))])
+                boxes.add(cx, cy, h, length * 0.55, width * 0.9, top, top + car.uniform(0.45, 0.6), self.glass)
         for x, y in self.sidewalk:
             if rng.random() < 0.12:  # a pedestrian
                 boxes.add(x + rng.normal(0, 0.3), y + rng.normal(0, 0.3), rng.uniform(0, 2 * math.pi),

@@ -15,7 +15,7 @@ import numpy as np
 from schemas.errors import DatasetError, PipelineError
 
 KITTI_SENSOR_HEIGHT_M = 1.73  # Velodyne HDL-64 above the road on the KITTI car
-LANE_WIDTH_M = 2.4  # centre to centre: revisits stay inside the 3 m ground-truth radius and verification bound
+LANE_WIDTH_M = 2.0  # centre to centre; Scan Context R@1 on the reverse route falls from 0.93 at 1.2 m to 0.4-0.5 at 2 m and 0.05 at 2.4 m (3 m ground-truth radius)
 
 
 @dataclass
