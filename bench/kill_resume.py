@@ -240,8 +240,10 @@ def compare_runs(reference: Path, other: Path) -> list[str]:
         for rel in sorted(set(ref_files) & set(new_files)):
             if _sha256(ref_files[rel]) != _sha256(new_files[rel]):
                 problems.append(f"{rel}: bytes differ")
-    metrics = reference / "report" / "metrics.json"
-    if metrics.is_file() and metrics.read_bytes() != (other / "report" / "metrics.json").read_bytes():
+    metrics, other_metrics = reference / "report" / "metrics.json", other / "report" / "metrics.json"
+    if metrics.is_file() and not other_metrics.is_file():
+        problems.append(f"{other_metrics} missing")
+    elif metrics.is_file() and metrics.read_bytes() != other_metrics.read_bytes():
         problems.append("report/metrics.json differs")
     return problems
 

@@ -201,3 +201,19 @@ def test_embed_and_query_a_second_drive(run_dir, sim_lidar, tmp_path):
     assert summary["queries_with_ground_truth"] == 40
     # each query was taken half a metre from a database frame: a working model finds it
     assert summary["recall@1"] >= 0.6 and summary["recall@5"] >= summary["recall@1"], result.stdout
+
+
+@pytest.mark.parametrize("script, args", [
+    ("gtsam_optimise.py", ["--odometry", "{bad}", "--out", "{tmp}/corrected.txt"]),
+    ("deepmapping2_folder.py", ["{tmp}/dm2", "--init-poses", "{bad}"]),
+])
+def test_a_bad_pose_file_is_a_one_line_error(run_dir, tmp_path, script, args):
+    bad = tmp_path / "odometry.txt"
+    bad.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0.5 0 1 0 0 0 0 1\n")  # line 2: 11 numbers
+    argv = [a.format(bad=bad, tmp=tmp_path) for a in args]
+    result = subprocess.run([sys.executable, str(ROOT / "examples" / script), str(run_dir), *argv],
+                            capture_output=True, text=True, env=ENV, timeout=120)
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "Traceback" not in result.stderr, result.stderr
+    assert f"{bad}:2" in lines[0] and "expected 12 numbers" in lines[0], lines[0]

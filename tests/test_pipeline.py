@@ -44,7 +44,13 @@ def test_run_writes_every_export(lidar_run):
     assert "temporal" in set(edges["kind"])
     assert (lidar_run / "model" / "network.json").is_file()
     metrics = json.loads((lidar_run / "report" / "metrics.json").read_text())
-    assert 0 <= metrics["final"]["recall@1"] <= 1
+    # floors a broken pipeline misses: verification that accepts look-alikes loses precision, one that
+    # accepts nothing (or an expand that proposes nothing) loses the revisits the graph covers
+    verified = metrics["edges"]["verified"]
+    assert verified["n_edges"] >= 8 and verified["precision"] >= 0.9, verified
+    assert metrics["revisit_coverage"]["verified"]["share"] >= 0.1, metrics["revisit_coverage"]
+    assert [e["epoch"] for e in metrics["per_epoch"]] == [1, 2]
+    assert 0 <= metrics["final"]["recall@1"] <= metrics["final"]["recall@5"] <= metrics["final"]["recall@10"] <= 1
     assert (lidar_run / "report" / "report.html").stat().st_size > 10_000
     info = json.loads((lidar_run / "run.json").read_text())
     assert info["seed"] == 0 and "torch" in info["versions"] and info["config"]["run"]["epochs"] == 2
@@ -68,14 +74,18 @@ def test_changed_parameter_reruns_only_downstream(lidar_run, sim_lidar, tmp_path
     ran = [l.split()[0] for l in result.stderr.splitlines() if "ran in" in l]
     assert ran == ["evaluate"], result.stderr
     status = cli("status", lidar_run)
-    assert "evaluate" in status.stdout
+    rows = {line.split()[0]: line.split()[1] for line in status.stdout.strip().splitlines()}
+    assert rows["evaluate"] == "done" and set(rows.values()) == {"done"}, status.stdout
 
 
 def test_export_command_rewrites_one_format(lidar_run):
-    before = (lidar_run / "export" / "loop_closures.g2o").read_text()
+    g2o = lidar_run / "export" / "loop_closures.g2o"
+    before = g2o.read_text()
+    assert "EDGE_SE3:QUAT" in before
+    g2o.unlink()  # the rewrite must write the file, not find the old one in place
     result = cli("export", lidar_run, "--format", "g2o")
     assert result.returncode == 0, result.stderr
-    assert (lidar_run / "export" / "loop_closures.g2o").read_text() == before
+    assert g2o.read_text() == before
 
 
 def test_embed_a_sequence_with_the_saved_model(lidar_run, sim_lidar, tmp_path):
@@ -132,6 +142,33 @@ def test_a_corrupt_frame_stops_or_is_skipped(tmp_path, sim_lidar):
     dropped = json.loads((tmp_path / "r" / "ingest" / "dropped_frames.json").read_text())
     assert [d["source"] for d in dropped] == ["scans/000007.bin"]
     assert pq.read_table(tmp_path / "r" / "export" / "frames.parquet").num_rows == 39
+
+
+def _corrupt(kind: str) -> tuple[str, bytes]:
+    """A frame file whose content its decoder must refuse: (name, bytes)."""
+    return {"pcd": ("000007.pcd", b"# .PCD v0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\n"
+                                  b"WIDTH 10\nHEIGHT 1\nPOINTS 10\nDATA binary\n" + b"\0" * 12),
+            "ply": ("000007.ply", b"ply\nformat binary_little_endian 1.0\nelement vertex 10\n"
+                                  b"property float x\nproperty float y\nproperty float z\nend_header\n" + b"\0" * 12),
+            "npy": ("000007.npy", b"\x93NUMPY garbage that is no header"),
+            "png": ("000007.png", b"\x89PNG\r\n\x1a\n" + b"\0" * 40)}[kind]
+
+
+@pytest.mark.parametrize("kind", ["pcd", "ply", "npy", "png"])
+def test_a_corrupt_frame_of_any_format_is_one_line_from_a_worker(tmp_path, sim_lidar, sim_panorama, kind):
+    """Decoded in an ingest worker process (several chunks, two workers), reported as one line naming it."""
+    source, folder, suffix = (sim_panorama, "images", ".png") if kind == "png" else (sim_lidar, "scans", ".bin")
+    data = tmp_path / "data"
+    (data / folder).mkdir(parents=True)
+    for src in sorted((source / folder).glob(f"*{suffix}"))[:30]:
+        if src.stem != "000007":
+            (data / folder / src.name).symlink_to(src)
+    name, content = _corrupt(kind)
+    (data / folder / name).write_bytes(content)
+    result = cli("run", data, "--out", tmp_path / "r", "--quiet", "--set", "ingest.chunk_frames=4",
+                 "--set", "run.workers=2")
+    one_line_error(result, name)
+    assert not (tmp_path / "r" / "export").exists()
 
 
 def test_lock_refuses_a_second_run(tmp_path, sim_lidar):

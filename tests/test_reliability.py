@@ -1,8 +1,8 @@
 """Reliability and safety of real runs: SIGKILL anywhere then resume, damaged cache entries, a full disk,
 Ctrl-C, and untrusted files (no unsafe deserialisation in the package, malicious checkpoints refused).
 
-All runs use 40 frames of the session's simulated LiDAR drive (no poses: evaluate is not planned) with
-small settings; one uninterrupted reference run is shared and copied where a test needs to damage it.
+All runs use 40 frames of the session's simulated LiDAR drive with their ground-truth poses (so evaluate
+runs and its metrics are compared too) and small settings; one uninterrupted reference run is shared and copied where a test needs to damage it.
 The full kill campaign (>= 20 kills over every stage) is bench/kill_resume.py.
 """
 from __future__ import annotations
@@ -42,6 +42,8 @@ def small_lidar(sim_lidar, tmp_path_factory) -> Path:
     (data / "scans").mkdir(parents=True)
     for src in sorted((sim_lidar / "scans").iterdir())[:40]:
         (data / "scans" / src.name).symlink_to(src)
+    poses = (sim_lidar / "poses.txt").read_text().splitlines()[:40]
+    (data / "poses.txt").write_text("\n".join(poses) + "\n")
     return data
 
 
@@ -87,6 +89,7 @@ def test_sigkill_inside_stages_then_resume_gives_identical_exports(small_lidar, 
     campaign = run_campaign(small_lidar, tmp_path, ARGS, ref_dir, info["order"], info["seconds"], kills,
                             timeout=300)
     report = [asdict(k) for k in kills]
+    assert "evaluate" in info["order"] and (ref_dir / "report" / "metrics.json").is_file()  # compared below
     assert len(campaign.killed) >= 2, report
     assert [r["differences"] for r in campaign.rounds] == [[] for _ in campaign.rounds], report
     assert campaign.survived == len(campaign.killed)
