@@ -252,8 +252,8 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     links, link_ok, link_score = np.tile(np.eye(3), (len(scans) - 1, 1, 1)), np.zeros(len(scans) - 1, bool), []
     for k in range(len(scans) - 1):  # the temporal registrations calibrate computes: k+1 into k
         m = co.match(queries[k + 1], co.likelihood_field(scans[k], p), p)
-        links[k], link_ok[k] = m["pose"], m["ok"] and m["score"] >= link_min
-        link_score.append(m["score"])
+        links[k], link_ok[k] = m["pose"], m["ok"] and m["likelihood"] >= link_min
+        link_score.append(m["likelihood"])
     return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
             "radius": radius, "max_frames": max_frames, "fields": {}, "link_score": np.array(link_score)}
 
@@ -295,19 +295,35 @@ def _corr_chunk(args) -> list[dict]:
         if mirror:
             query = co.prepare_query(co.mirrored(query.points), state["p"])
         res = co.match(query, _corr_field(state, a), state["p"])
+        if state.get("symmetric") and res["ok"]:  # a's submap into b's as well: both must agree
+            back = _corr_query(state, a)
+            if mirror:
+                back = co.prepare_query(co.mirrored(back.points), state["p"])
+            other = co.match(back, _corr_field(state, b), state["p"])
+            for key in ("score", "likelihood"):
+                res[key] = min(res[key], other[key]) if other["ok"] else 0.0
         res["transform"] = co.to_4x4(res["pose"])
         out.append(res)
     return out
 
 
-def check_correlative(points, poses, pairs, workers: int, null: str = "mirror", false_accept_rate: float = 0.01,
-                      link_min: float = 0.5, radius: float = 3.0, max_frames: int = 4, null_pairs: int = 300,
-                      score_key: str = "score", query: str = "scan", params: dict | None = None) -> dict:
+def check_correlative(points, poses, pairs, workers: int, null: str = "far", false_accept_rate: float = 0.01,
+                      link_min: float | None = None, radius: float = 10.0, max_frames: int = 12, null_pairs: int = 600,
+                      score_key: str = "likelihood", query: str = "submap", params: dict | None = None,
+                      symmetric: bool = False) -> dict:
+    """The pipeline's defaults (verify.submap_radius 10, submap_max_frames 12, search_window 2.5, null from
+    paircheck2d.null_pairs with 600 pairs, false_accept_rate 0.01). null: far / mirror = verify.null;
+    mirror-bench = the bench pairs themselves with the query mirrored."""
+    from stages.geometry.paircheck2d import LINK_MIN_SCORE, NULL_NEAR_WINDOW, NULL_SEED, null_pairs as make_null
+
+    link_min = LINK_MIN_SCORE if link_min is None else link_min
     t0 = time.perf_counter()
     state = _corr_prepare(points, link_min, radius, max_frames, params)
     state["query"] = query
-    for i in np.unique(pairs[:, 0]).tolist():  # submap fields of the candidates (cached per frame, as calibrate would)
+    state["symmetric"] = symmetric
+    for i in np.unique(pairs).tolist():  # submaps (cached per frame, as calibrate would)
         _corr_field(state, i)
+        _corr_query(state, i)
     prep_s = time.perf_counter() - t0
     flagged = np.concatenate([pairs, np.zeros((len(pairs), 1), np.int64)], axis=1)
     t0 = time.perf_counter()
@@ -315,16 +331,20 @@ def check_correlative(points, poses, pairs, workers: int, null: str = "mirror", 
     check_s = time.perf_counter() - t0
     rng = np.random.default_rng(SEED + 1)
     n = len(points)
-    if null == "mirror":  # the candidates themselves, the query mirrored: no rigid motion explains them
+    if null == "mirror":  # as calibrate: half temporal neighbours, half far in time, the query mirrored
+        sample = make_null(np.zeros(n, np.int64), NULL_NEAR_WINDOW, null_pairs, NULL_SEED)
+        for i in np.unique(sample).tolist():
+            _corr_field(state, i)
+            _corr_query(state, i)
+        null_in = np.concatenate([sample, np.ones((len(sample), 1), np.int64)], axis=1)
+    elif null == "mirror-bench":  # the bench pairs themselves, the query mirrored: no rigid motion explains them
         sample = pairs[rng.choice(len(pairs), min(null_pairs, len(pairs)), replace=False)]
         null_in = np.concatenate([sample, np.ones((len(sample), 1), np.int64)], axis=1)
-    else:  # "far": random pairs more than 50 frames apart (may hold true revisits)
-        a = rng.integers(0, n, 4 * null_pairs)
-        b = rng.integers(0, n, 4 * null_pairs)
-        keep = np.abs(a - b) > MIN_GAP_FRAMES
-        sample = np.sort(np.stack([a[keep], b[keep]], 1), axis=1)[:null_pairs]
-        for i in np.unique(sample[:, 0]).tolist():
+    else:  # "far", as calibrate: frames more than 10 apart in time, not mirrored (may hold true revisits)
+        sample = make_null(np.zeros(n, np.int64), NULL_NEAR_WINDOW, null_pairs, NULL_SEED, "far")
+        for i in np.unique(sample).tolist():
             _corr_field(state, i)
+            _corr_query(state, i)
         null_in = np.concatenate([sample, np.zeros((len(sample), 1), np.int64)], axis=1)
     null_res = _run_chunks(_corr_chunk, state, null_in, workers)
     null_scores = np.array([r[score_key] if r["ok"] else 0.0 for r in null_res])
@@ -343,7 +363,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str = "mirror", 
             "null_quantiles": np.round(np.quantile(null_scores, [0.5, 0.9, 0.99, 1.0]), 4).tolist(),
             "links_ok": round(float(state["link_ok"].mean()), 4),
             "settings": {**state["derived"], "radius": radius, "max_frames": max_frames, "link_min": link_min,
-                         "false_accept_rate": false_accept_rate, "score": score_key, "query": query,
+                         "false_accept_rate": false_accept_rate, "score": score_key, "query": query, "symmetric": symmetric,
                          "window": state["p"].window, "angle_step_deg": state["p"].angle_step_deg}}
 
 
@@ -379,7 +399,7 @@ def main(argv=None) -> None:
     parser.add_argument("--checks", default="icp,correlative")
     parser.add_argument("--logs", default=",".join(LOGS))
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--null", default="mirror", help="correlative: empirical null (mirror | shuffle)")
+    parser.add_argument("--null", default="far", help="correlative: empirical null (far | mirror | mirror-bench)")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
     args = parser.parse_args(argv)
     if not DATA.is_dir():

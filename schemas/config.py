@@ -46,6 +46,8 @@ class IngestConfig(Section):
     min_range: float = Field(1.0, ge=0, description="metres; closer returns (the vehicle itself) are dropped")
     max_range: float = Field(50.0, gt=0, description="metres; farther returns are dropped, clouds scaled by 1/max_range")
     verify_voxel: float = Field(0.75, gt=0, description="metres; voxel of the downsampled cloud used by ICP")
+    planar_voxel: float = Field(0.0, ge=0, description="metres; voxel of 2D laser scans (replaces verify_voxel "
+                                "and normal_radius there); 0 = from the data: 1 % of the 95th-percentile range")
     normal_radius: float = Field(2.0, gt=0, description="metres; neighbourhood radius of normal estimation")
     normal_max_nn: int = Field(20, ge=3, description="max neighbours of normal estimation")
     sc_rings: int = Field(20, ge=2, description="Scan Context rings (yaw estimate before ICP)")
@@ -120,6 +122,25 @@ class VerifyConfig(Section):
     ransac_iterations: int = Field(500, ge=1, description="RANSAC iterations")
     min_inliers: int = Field(30, ge=1, description="absolute floor of RANSAC inliers")
     shard_pairs: int = Field(256, ge=1, description="pairs per parallel task; finished shards survive a kill")
+    planar_matcher: Literal["correlative", "icp"] = Field(
+        "correlative", description="2D laser scans: global correlative scan matching of local submaps "
+        "(Olson 2009, Cartographer-style multi-resolution search over 360 degrees) or scan-to-scan ICP")
+    threshold_rule: Literal["null", "tfvpr"] = Field(
+        "null", description="2D laser correlative check: null = accept above the (1 - false_accept_rate) "
+        "quantile of an empirical null (verify.null); tfvpr = the paper's eps_i from temporal neighbours. ICP "
+        "and panorama checks always use tfvpr")
+    null: Literal["mirror", "far"] = Field(
+        "mirror", description="threshold_rule = null: mirror = submaps against mirror images of others (no rigid "
+        "motion explains them; misses aliasing between look-alike rooms); far = frames far apart in time as "
+        "they are (holds the scene's aliasing, but also its true revisits, which raise the threshold)")
+    false_accept_rate: float = Field(0.002, gt=0, lt=1, description="threshold_rule = null: share of null pairs "
+                                     "allowed to pass (measured on CARMEN logs, bench/bench_pairs_carmen.py)")
+    null_pairs: int = Field(1000, ge=20, description="threshold_rule = null: null pairs scored per sequence")
+    submap_radius: float = Field(10.0, gt=0, description="metres of travel; 2D laser submaps hold the temporal "
+                                 "neighbours this close along the chained registrations")
+    submap_max_frames: int = Field(12, ge=0, description="2D laser submaps: at most this many neighbours each way")
+    search_window: float = Field(2.5, gt=0, description="metres; correlative matcher searches translations "
+                                 "within +- this (all headings)")
 
 
 class BaselineConfig(Section):

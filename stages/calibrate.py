@@ -12,8 +12,9 @@ import pyarrow.parquet as pq
 
 from stages.learning.labels import load_labels
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
+from stages.geometry.paircheck2d import calibrate_planar, failure_warning, reason_counts, uses_correlative
 
-VERSION = 2  # 2: failed temporal checks no longer lower eps_i
+VERSION = 3  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null
 SECTIONS = ("verify",)
 
 RULES = {"min": np.min, "mean": np.mean, "median": np.median, "max": np.max}
@@ -46,6 +47,8 @@ def per_frame_thresholds(n: int, src: np.ndarray, dst: np.ndarray, scores: np.nd
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg = conf["verify"]
     store = FrameStore(inputs["frames"])
+    if uses_correlative(store.meta, cfg):
+        return _main_planar(cfg, inputs, out, env)
     sets, _ = load_labels(inputs["labels"])
     indptr, indices = sets["temporal"]
     rows = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr))
@@ -58,5 +61,28 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                                table.column("score").to_numpy(zero_copy_only=False), cfg["eps_rule"], ok=ok)
     np.save(out / "eps.npy", eps)
     pq.write_table(table, out / "temporal_checks.parquet")
+    counts = reason_counts(table)
+    warning = failure_warning("calibrate", int(np.isnan(eps).sum()), n, counts)
+    if warning:
+        env.log.warning(warning)
     return {"temporal_pairs": len(pairs), "ok_share": float(ok.mean()) if len(ok) else 0.0,
+            "eps_median": float(np.nanmedian(eps)) if np.isfinite(eps).any() else None,
+            "frames_uncalibrated": int(np.isnan(eps).sum()), "failures": counts}
+
+
+def _main_planar(cfg: dict, inputs: dict[str, Path], out: Path, env) -> dict:
+    """2D laser scans: consecutive-scan links, local submaps, threshold from the mirror null (paircheck2d)."""
+    res = calibrate_planar(inputs["frames"], cfg, out, env.executor, env.progress)
+    links = res["links"]
+    if cfg["threshold_rule"] == "null":
+        eps = np.full(res["frames"], res["threshold"], dtype=np.float32)
+    else:  # tfvpr: eps_i from the frame's registrations to its temporal neighbours (here: consecutive scans)
+        eps = per_frame_thresholds(res["frames"], links.column("src").to_numpy(), links.column("dst").to_numpy(),
+                                   links.column("score").to_numpy(zero_copy_only=False), cfg["eps_rule"],
+                                   ok=links.column("ok").to_numpy(zero_copy_only=False))
+    np.save(out / "eps.npy", eps)
+    warning = failure_warning("calibrate", res["failed_frames"], res["frames"], res["summary"]["link_failures"])
+    if warning:
+        env.log.warning(warning)
+    return {"matcher": "correlative", "threshold_rule": cfg["threshold_rule"], **res["summary"],
             "eps_median": float(np.nanmedian(eps)) if np.isfinite(eps).any() else None}

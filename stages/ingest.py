@@ -112,6 +112,34 @@ def _compact_rows(path: Path, rows: int, shape: tuple[int, ...]) -> None:
     tmp.replace(path)
 
 
+def _sensor_settings(spec, p: dict) -> dict:
+    """Measured facts of the scans (a sample) and, for 2D laser scans, the settings derived from them."""
+    from stages.geometry.sensor_settings import derive_settings, measure_scans
+    from stages.io.dataset import load_frame
+
+    def sample(count: int) -> list:
+        last = max(len(spec.frames) - 1, 0)
+        picks = np.unique(np.linspace(0, last, min(len(spec.frames), count)).round().astype(int))
+        scans = []
+        for i in picks.tolist():
+            try:
+                scans.append(np.asarray(load_frame(spec, i))[:, :3])
+            except DatasetError:
+                continue  # a bad frame is reported by its chunk
+        return scans
+
+    scans = sample(10)  # a few first: 3D LiDAR only records what it measured
+    try:
+        measured = measure_scans(scans)
+    except ValueError:  # no frame, or only empty scans
+        return None
+    if not measured["planar"]:
+        return measured
+    scans = sample(200)
+    measured = measure_scans(scans)
+    return {**measured, **derive_settings(measured, scans, voxel=p["planar_voxel"] or None)}
+
+
 def _yaw(poses: np.ndarray) -> np.ndarray:
     return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
 
@@ -122,6 +150,11 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     p = conf["ingest"]
     spec = env.dataset
     n = len(spec.frames)
+    sensor = _sensor_settings(spec, p) if spec.modality == "lidar" else None
+    if sensor is not None and sensor["planar"]:  # 2D laser: a 0.75 m voxel leaves ~25 points of an indoor scan
+        p = {**p, "verify_voxel": sensor["voxel"], "normal_radius": sensor["normal_radius"]}
+        env.log.info("ingest: 2D laser scans (median range %.1f m, %d points): verification voxel %.3f m",
+                     sensor["median_range"], sensor["points_per_scan"], sensor["voxel"])
     tasks = [{"spec": sub, "first": first, "params": p} for first, sub in _chunk_specs(spec, p["chunk_frames"])]
     results = env.executor.map(prepare_chunk, tasks)
     results = env.progress(results, total=len(tasks), desc=f"ingest ({p['chunk_frames']}/task)")
@@ -189,7 +222,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     meta = {"vertical_fov": _vertical_fov(spec, p) if spec.modality == "panorama" else None,
             "modality": spec.modality, "layout": spec.layout, "name": spec.name, "frames": len(keep),
             "input_frames": n, "has_poses": spec.poses is not None, "gray_size": gray_size,
-            "dataset_root": str(spec.root)}
+            "dataset_root": str(spec.root), "sensor_settings": sensor}
     (out / "meta.json").write_text(json.dumps(meta, indent=2))
     (out / "report").mkdir(exist_ok=True)
     (out / "report" / "dropped_frames.json").write_text(json.dumps(dropped, indent=2))

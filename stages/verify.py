@@ -8,8 +8,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
+from stages.geometry.paircheck2d import PlanarStore, failure_warning, reason_counts, uses_correlative
 
-VERSION = 1
+VERSION = 2  # 2: 2D laser scans checked by the correlative matcher against submaps
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -35,7 +36,9 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     eps = np.load(inputs["calibration"] / "eps.npy")
     src = candidates.column("src").to_numpy()
     dst = candidates.column("dst").to_numpy()
-    table = run_sharded(store, pairs_array(src, dst), cfg, out / "shards", env.executor, env.progress,
+    planar = uses_correlative(store.meta, cfg)  # 2D laser: submap against submap, threshold from the null
+    checker = PlanarStore(inputs["frames"], cfg, inputs["calibration"]).using("submap") if planar else store
+    table = run_sharded(checker, pairs_array(src, dst), cfg, out / "shards", env.executor, env.progress,
                         f"verify e{env.epoch}")
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     translation = np.linalg.norm(poses[:, :3, 3], axis=1) if len(poses) else np.zeros(0)
@@ -44,7 +47,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         table.column("score").to_numpy(zero_copy_only=False),
         np.nan_to_num(table.column("rmse").to_numpy(zero_copy_only=False), nan=0.0), translation,
         PAIR_RULES[cfg["eps_pair"]](eps[src], eps[dst]) if len(src) else np.zeros(0),
-        min_fitness=cfg["min_fitness"], max_rmse=cfg["max_rmse"], max_translation=cfg["max_translation"],
+        min_fitness=0.0 if planar else cfg["min_fitness"], max_rmse=cfg["max_rmse"],
+        max_translation=cfg["max_translation"],
         min_inliers=cfg["min_inliers"])
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
     reasons[(~accepted) & (reasons == "")] = "below threshold"
@@ -52,5 +56,13 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     table = table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons.tolist(), pa.string()))
     table = table.append_column("feature_distance", candidates.column("feature_distance"))
     pq.write_table(table, out / "verified.parquet")
-    return {"pairs": len(src), "accepted": int(accepted.sum()),
+    counts = reason_counts(table)
+    ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    touched = np.unique(np.concatenate([src, dst]))
+    scored = np.unique(np.concatenate([src[ok], dst[ok]]))
+    warning = failure_warning(f"verify e{env.epoch}", len(touched) - len(scored), len(touched), counts)
+    if warning:
+        env.log.warning(warning)
+    return {"pairs": len(src), "accepted": int(accepted.sum()), "matcher": "correlative" if planar else "default",
+            "unscorable": counts, "frames_unverifiable": int(len(touched) - len(scored)),
             "pairs_per_s": None if env.elapsed() == 0 else round(len(src) / env.elapsed(), 1)}

@@ -130,7 +130,7 @@ def prepare_query(points_xy: np.ndarray, p: MatchParams) -> Query:
     shift = p.half_extent - p.window
     cx = np.floor((rx + shift) / p.resolution).astype(np.int64)
     cy = np.floor((ry + shift) / p.resolution).astype(np.int64)
-    return Query(points=pts, base=cy * p.cells + cx)
+    return Query(points=pts, base=(cy * p.cells + cx).astype(np.int32))
 
 
 def _search(query: Query, fld: Field, p: MatchParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -144,7 +144,7 @@ def _search(query: Query, fld: Field, p: MatchParams) -> tuple[np.ndarray, np.nd
     tx, ty = np.tile(tx, rotations), np.tile(ty, rotations)
     for h in range(p.levels, -1, -1):
         flat = fld.levels[h].ravel()
-        score = flat[query.base[rot] + (ty * n + tx)[:, None]].mean(axis=1)
+        score = flat[query.base[rot] + (ty * n + tx).astype(np.int32)[:, None]].sum(axis=1)
         count = p.beam if h else p.refine
         keep = np.argpartition(-score, count)[:count] if len(score) > count else np.arange(len(score))
         rot, tx, ty, score = rot[keep], tx[keep], ty[keep], score[keep]

@@ -54,6 +54,10 @@ class FrameStore:
 
 def check_shard(task: dict) -> pa.Table:
     """Geometric check of every pair (a, b), a < b; relative pose maps b's points into a's frame."""
+    if task["modality"] == "planar":  # 2D laser scans / submaps: the correlative matcher (paircheck2d)
+        from stages.geometry.paircheck2d import check_planar_shard
+
+        return check_planar_shard(task)
     pairs, frames, params = task["pairs"], task["frames"], task["params"]
     rows = {name: [] for name in CHECK_SCHEMA.names}
     if task["modality"] == "lidar":

@@ -67,15 +67,17 @@ def measure_scans(scans, sample: int = SAMPLE_SCANS) -> dict:
             "planar": bool(max_abs_z <= PLANAR_Z_TOL)}
 
 
-def derive_settings(measured: dict, scans=None) -> dict:
+def derive_settings(measured: dict, scans=None, voxel: float | None = None) -> dict:
     """Verification settings from measure_scans' facts.
 
     voxel = clip(p95_range / 100, 0.03, 1.5) m (kiss-icp's rule on a robust range); normal radius = 4 voxels;
     ICP correspondence distance = 3 voxels; min points = 25 % of a typical downsampled scan, 10..50
     (with `scans` given the downsampled count is measured, else estimated from the points per scan);
     network range normalisation = 1.1 x p95 range. Planar scans also get the correlative matcher's grid:
-    resolution = voxel, likelihood sigma = 1.5 voxels, reach (query points used) = p95 range."""
-    voxel = float(np.clip(VOXEL_PER_RANGE * measured["p95_range"], MIN_VOXEL, MAX_VOXEL))
+    resolution = voxel, likelihood sigma = 1.5 voxels, reach (query points used) = p95 range.
+    A `voxel` given (a user's setting) replaces the derived one; the rest follow from it."""
+    if voxel is None or voxel <= 0:
+        voxel = float(np.clip(VOXEL_PER_RANGE * measured["p95_range"], MIN_VOXEL, MAX_VOXEL))
     if scans is not None and len(scans):
         picks = np.unique(np.linspace(0, len(scans) - 1, min(len(scans), 50)).round().astype(int))
         kept = float(np.median([voxel_count(_finite_xyz(scans[int(i)]), voxel) for i in picks]))

@@ -1,0 +1,242 @@
+"""2D laser verification: temporal links, local submaps and the empirical-null threshold (calibrate), and the
+correlative check of candidate pairs (verify).
+
+Calibrate registers consecutive scans (scan k+1 into scan k, correlative search + ICP), chains the links into
+a local submap per frame, and scores a sample of pairs that cannot be revisits, each frame's submap against
+a *mirror image* of another frame's submap (the scene's statistics, but no rigid motion maps one onto the
+other); the acceptance threshold is the (1 - false_accept_rate) quantile of those scores. Verify searches
+the later frame's submap against the earlier frame's submap field.
+
+Task dicts follow paircheck's FrameStore.tasks, so run_sharded shards, resumes and distributes the work.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from stages.geometry import correlative as co
+from stages.geometry.submaps import build_submap
+
+# A consecutive-scan registration scoring lower ends the submap chain there (CARMEN fhw / freiburg-campus:
+# 2 % of the links score below 0.52 / 0.35, the ones > 0.3 m off the corrected poses mostly below 0.4).
+LINK_MIN_SCORE = 0.45
+REASON_SETTINGS = {  # what a user can change when many frames fail for this reason
+    "too few points": "ingest.planar_voxel (smaller) or verify.min_points",
+    "weak registration": "verify.search_window (consecutive scans farther apart than the window?)",
+    "did not converge": "verify.icp_iterations",
+    "no correspondences within max_correspondence": "verify.max_correspondence or ingest.verify_voxel",
+}
+
+
+def is_planar(meta: dict) -> bool:
+    return bool((meta.get("sensor_settings") or {}).get("planar"))
+
+
+def uses_correlative(meta: dict, verify_cfg: dict) -> bool:
+    return meta.get("modality") == "lidar" and is_planar(meta) and verify_cfg["planar_matcher"] == "correlative"
+
+
+def match_params(meta: dict, verify_cfg: dict) -> co.MatchParams:
+    return co.params_from_settings(meta["sensor_settings"], window=float(verify_cfg["search_window"]))
+
+
+class PlanarStore:
+    """Planar scans from ingest (x, y of the verification clouds) and, once calibrate wrote them, submaps."""
+
+    def __init__(self, frames_dir: Path, verify_cfg: dict, calibration_dir: Path | None = None):
+        self.meta = json.loads((frames_dir / "meta.json").read_text())
+        self.modality = "planar"
+        self.offsets = np.load(frames_dir / "verify_offsets.npy")
+        self.xyz = np.memmap(frames_dir / "verify_xyz.f32", dtype=np.float32, mode="r").reshape(-1, 3)
+        self.params = match_params(self.meta, verify_cfg)
+        self.kind, self.mirror = "scan", False
+        self.sub_offsets = self.sub_xy = None
+        if calibration_dir is not None and (calibration_dir / "submap_offsets.npy").is_file():
+            self.sub_offsets = np.load(calibration_dir / "submap_offsets.npy")
+            self.sub_xy = np.memmap(calibration_dir / "submap_xy.f32", dtype=np.float32, mode="r").reshape(-1, 2)
+            self.kind = "submap"
+
+    @property
+    def frames(self) -> int:
+        return len(self.offsets) - 1
+
+    def scan(self, i: int) -> np.ndarray:
+        return np.array(self.xyz[int(self.offsets[i]):int(self.offsets[i + 1]), :2], dtype=np.float64)
+
+    def frame(self, i: int) -> np.ndarray:
+        if self.kind == "scan":
+            return self.scan(i)
+        return np.array(self.sub_xy[int(self.sub_offsets[i]):int(self.sub_offsets[i + 1])], dtype=np.float64)
+
+    def using(self, kind: str, mirror: bool = False) -> "PlanarStore":
+        self.kind, self.mirror = kind, mirror
+        return self
+
+    def tasks(self, pairs: np.ndarray, shard_pairs: int, params: dict) -> list[dict]:
+        out = []
+        for start in range(0, len(pairs), shard_pairs):
+            shard = pairs[start:start + shard_pairs]
+            out.append({"modality": "planar", "pairs": shard, "mirror": self.mirror,
+                        "frames": {int(i): self.frame(int(i)) for i in np.unique(shard)},
+                        "match": self.params.__dict__})
+        return out
+
+
+def check_planar_shard(task: dict) -> pa.Table:
+    """Pairs (a, b): b's points (mirrored for the null) searched against a's field; the pose maps b into a.
+
+    score = mean likelihood of b's points at the found pose; inliers = per mille of them within
+    inlier_distance of a's points."""
+    from stages.geometry.paircheck import CHECK_SCHEMA
+
+    p = co.MatchParams(**task["match"])
+    frames, fields, queries = task["frames"], {}, {}
+    rows = {name: [] for name in CHECK_SCHEMA.names}
+    for a, b in np.asarray(task["pairs"]).tolist():
+        if a not in fields:
+            fields[a] = co.likelihood_field(frames[a], p)
+        if b not in queries:
+            pts = co.mirrored(frames[b]) if task["mirror"] else frames[b]
+            queries[b] = co.prepare_query(pts, p)
+        res = co.match(queries[b], fields[a], p)
+        rows["src"].append(a)
+        rows["dst"].append(b)
+        rows["ok"].append(bool(res["ok"]))
+        rows["reason"].append(res["reason"])
+        rows["score"].append(float(res["likelihood"]))  # separated true / false CARMEN pairs a little better
+        rows["inliers"].append(int(round(1000 * res["score"])))  # share within inlier_distance, per mille
+        rows["rmse"].append(float("nan"))
+        rows["yaw"].append(float(res["yaw"]))
+        rows["relative_pose"].append(co.to_4x4(res["pose"]).reshape(16).tolist())
+    return pa.table(rows, schema=CHECK_SCHEMA)
+
+
+def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str = "mirror") -> np.ndarray:
+    """Pairs for the empirical null, no ground truth needed.
+
+    mirror: half temporal neighbours (the same place: only the mirror image makes them a non-match), half
+    frames more than 2 windows apart, checked against a mirror image; far: frames more than 2 windows apart
+    as they are (the scene's own aliasing, but also the sequence's true revisits)."""
+    rng = np.random.default_rng(seed)
+    n = len(runs)
+    if n < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    a = rng.integers(0, n, 2 * count)
+    far_b = rng.integers(0, n, 2 * count)
+    far = np.stack([a, far_b], 1)[np.abs(far_b - a) > 2 * window]
+    if kind == "far":
+        return np.sort(far[:count], axis=1).astype(np.int64)
+    near_b = np.clip(a + rng.integers(1, window + 1, 2 * count), 0, n - 1)
+    near = np.stack([a, near_b], 1)[(near_b != a) & (runs[near_b] == runs[a])]
+    half = min(len(near), count // 2)
+    pairs = np.concatenate([near[:half], far[: count - half]])
+    return np.sort(pairs, axis=1).astype(np.int64)
+
+
+def null_threshold(scores: np.ndarray, false_accept_rate: float) -> float:
+    """Score a pair must exceed so that at most false_accept_rate of the null pairs would pass."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if len(scores) == 0:
+        return float("inf")
+    return float(np.quantile(scores, 1.0 - false_accept_rate))
+
+
+def mark_weak_links(table: pa.Table) -> pa.Table:
+    """Consecutive-scan registrations scoring below LINK_MIN_SCORE become failures (ok False, a reason)."""
+    ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    score = table.column("score").to_numpy(zero_copy_only=False)
+    weak = ok & (score < LINK_MIN_SCORE)
+    reasons = table.column("reason").to_pylist()
+    reasons = [f"weak registration (score {s:.2f} < {LINK_MIN_SCORE})" if w else r
+               for r, s, w in zip(reasons, score.tolist(), weak.tolist())]
+    table = table.set_column(table.schema.get_field_index("ok"), "ok", pa.array(ok & ~weak))
+    return table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
+
+
+def write_submaps(store: PlanarStore, links: pa.Table, radius: float, max_frames: int, out: Path) -> dict:
+    """Every frame's submap from the chained links, voxelised, into out/submap_xy.f32 + submap_offsets.npy."""
+    n = store.frames
+    chain = np.tile(np.eye(3), (max(n - 1, 0), 1, 1))
+    chain_ok = np.zeros(max(n - 1, 0), dtype=bool)
+    src = links.column("src").to_numpy()
+    poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    chain[src] = poses[:, [0, 1, 3]][:, :, [0, 1, 3]]
+    chain_ok[src] = ok
+    scans = [store.scan(i) for i in range(n)]
+    offsets, sizes = [0], []
+    with open(out / "submap_xy.f32", "wb") as f:
+        for i in range(n):
+            pts, members = build_submap(i, scans, chain, chain_ok, radius=radius, max_frames=max_frames,
+                                        voxel=store.meta["sensor_settings"]["voxel"])
+            f.write(pts.astype(np.float32).tobytes())
+            offsets.append(offsets[-1] + len(pts))
+            sizes.append(len(members))
+    np.save(out / "submap_offsets.npy", np.asarray(offsets, dtype=np.int64))
+    return {"submap_frames_median": float(np.median(sizes)) if sizes else 0.0,
+            "links_ok_share": float(ok.mean()) if len(ok) else 0.0}
+
+
+def reason_counts(table: pa.Table) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for ok, reason in zip(table.column("ok").to_pylist(), table.column("reason").to_pylist()):
+        if not ok:
+            key = reason.split(" (")[0] or "failed"
+            counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+def failure_warning(what: str, failed_frames: int, frames: int, counts: dict[str, int]) -> str | None:
+    """One line when more than 10 % of the frames could not be calibrated / verified, else None."""
+    if frames == 0 or failed_frames <= 0.1 * frames or not counts:
+        return None
+    reason = max(counts, key=counts.get)
+    setting = REASON_SETTINGS.get(reason, "the verify settings")
+    return (f"{what}: {failed_frames} of {frames} frames ({100 * failed_frames / frames:.0f} %) failed, mostly "
+            f"'{reason}' ({counts[reason]} checks); change {setting}")
+
+
+NULL_NEAR_WINDOW = 5  # frames: the null's "near" half pairs a frame with one of its next 5
+NULL_SEED = 0
+
+
+def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, progress=None) -> dict:
+    """Links, submaps and the mirror-null threshold of a 2D laser sequence; writes temporal_checks.parquet,
+    submap files and null_scores.npy into out. Returns {links (table), threshold, null_scores, summary}."""
+    import pyarrow.parquet as pq
+
+    from stages.geometry.paircheck import pairs_array, run_sharded
+
+    runs = pq.read_table(frames_dir / "frames.parquet", columns=["run"]).column("run").to_numpy()
+    store = PlanarStore(frames_dir, verify_cfg)
+    n = store.frames
+    k = np.arange(max(n - 1, 0))
+    k = k[runs[k] == runs[k + 1]]
+    links = run_sharded(store.using("scan"), pairs_array(k, k + 1), verify_cfg, out / "shards_links", executor,
+                        progress, "consecutive scans")
+    links = mark_weak_links(links)
+    pq.write_table(links, out / "temporal_checks.parquet")
+    summary = write_submaps(store, links, float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]),
+                            out)
+    kind = verify_cfg["null"]
+    submaps = PlanarStore(frames_dir, verify_cfg, out).using("submap", mirror=kind == "mirror")
+    pairs = null_pairs(runs, NULL_NEAR_WINDOW, int(verify_cfg["null_pairs"]), NULL_SEED, kind)
+    null = run_sharded(submaps, pairs, verify_cfg, out / "shards_null", executor, progress, f"null pairs ({kind})")
+    scores = np.where(null.column("ok").to_numpy(zero_copy_only=False),
+                      null.column("score").to_numpy(zero_copy_only=False), 0.0).astype(np.float32)
+    np.save(out / "null_scores.npy", scores)
+    threshold = null_threshold(scores, float(verify_cfg["false_accept_rate"]))
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    linked = np.zeros(n, dtype=bool)
+    src = links.column("src").to_numpy()
+    linked[src[ok]] = True
+    linked[src[ok] + 1] = True
+    summary.update(null=kind, null_pairs=int(len(scores)), null_threshold=round(threshold, 4),
+                   null_quantiles={q: round(float(np.quantile(scores, q)), 4) for q in (0.5, 0.9, 0.99)}
+                   if len(scores) else {}, frames_unlinked=int((~linked).sum()), link_failures=reason_counts(links),
+                   sensor_settings=store.meta["sensor_settings"])
+    return {"links": links, "threshold": threshold, "null_scores": scores, "summary": summary,
+            "failed_frames": int((~linked).sum()), "frames": n}

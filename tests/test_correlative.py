@@ -1,0 +1,243 @@
+"""2D laser verification: settings from the data, submaps, the correlative matcher, nulls, and the stages on a
+synthetic CARMEN log (ray-cast 180-degree scans of a small building, driven round twice, once each way)."""
+from __future__ import annotations
+
+import gzip
+import json
+import logging
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from stages.geometry import correlative as co
+from stages.geometry.paircheck2d import failure_warning, null_pairs, null_threshold
+from stages.geometry.sensor_settings import derive_settings, measure_scans
+from stages.geometry.submaps import build_submap, se2, se2_inv, submap_members, transform_xy, voxelise_xy
+
+CARMEN = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
+
+
+def building() -> np.ndarray:
+    """Wall segments (S, 4) of a 20 x 12 m building: outer walls, an inner block, asymmetric clutter."""
+    walls = [(0, 0, 20, 0), (20, 0, 20, 12), (20, 12, 0, 12), (0, 12, 0, 0),
+             (4, 4, 16, 4), (16, 4, 16, 8), (16, 8, 4, 8), (4, 8, 4, 4),
+             (2.0, 0, 2.0, 1.2), (9, 12, 9, 10.8), (18.5, 5, 20, 5), (11, 0, 12, 1), (0, 9, 1.5, 10),
+             (6, 10.5, 7, 10.5), (13, 1.5, 13.8, 1.5), (18, 10, 19, 11), (1, 6, 1.6, 6.6)]
+    rng = np.random.default_rng(11)  # doors and cabinets along the corridor walls: no two stretches alike
+    for _ in range(40):
+        side = rng.integers(4)
+        u, length = rng.uniform(1, 19), rng.uniform(0.3, 0.9)
+        depth = rng.uniform(0.2, 0.6)
+        if side == 0:
+            walls.append((u, depth, u + length, depth + rng.uniform(-0.3, 0.3)))
+        elif side == 1:
+            walls.append((u, 12 - depth, u + length, 12 - depth))
+        elif side == 2:
+            v = rng.uniform(1, 11)
+            walls.append((depth, v, depth + rng.uniform(-0.2, 0.2), v + length))
+        else:
+            v = rng.uniform(1, 11)
+            walls.append((20 - depth, v, 20 - depth, v + length))
+    return np.asarray(walls, dtype=np.float64)
+
+
+def ray_cast(x: float, y: float, yaw: float, walls: np.ndarray, beams: int = 181, max_range: float = 30.0):
+    angles = yaw + np.linspace(-math.pi / 2, math.pi / 2, beams)
+    d = np.stack([np.cos(angles), np.sin(angles)], 1)
+    a, e = walls[:, :2], walls[:, 2:] - walls[:, :2]
+    denom = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]
+    diff = a[None] - np.array([x, y])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (diff[..., 0] * e[None, :, 1] - diff[..., 1] * e[None, :, 0]) / denom
+        u = (diff[..., 0] * d[:, None, 1] - diff[..., 1] * d[:, None, 0]) / denom
+    t = np.where((t > 0) & (u >= 0) & (u <= 1) & np.isfinite(t), t, np.inf).min(axis=1)
+    return np.where(t < max_range, t, 0.0)
+
+
+def loop_poses() -> np.ndarray:
+    """(N, 3) x, y, yaw: round the corridor ring anticlockwise, then clockwise, ~1 m steps."""
+    corners = [(2, 2), (18, 2), (18, 10), (2, 10), (2, 2)]
+    pts = []
+    for (x0, y0), (x1, y1) in zip(corners[:-1], corners[1:]):
+        steps = int(round(math.hypot(x1 - x0, y1 - y0)))
+        for s in range(steps):
+            pts.append((x0 + (x1 - x0) * s / steps, y0 + (y1 - y0) * s / steps, math.atan2(y1 - y0, x1 - x0)))
+    forward = np.asarray(pts)
+    backward = forward[::-1].copy()
+    backward[:, 2] = np.arctan2(-np.sin(backward[:, 2]), -np.cos(backward[:, 2]))
+    return np.concatenate([forward, backward[1:]])
+
+
+def scan_points(ranges: np.ndarray) -> np.ndarray:
+    angles = np.linspace(-math.pi / 2, math.pi / 2, len(ranges))
+    keep = ranges > 0
+    return np.stack([ranges[keep] * np.cos(angles[keep]), ranges[keep] * np.sin(angles[keep]),
+                     np.zeros(keep.sum())], 1)
+
+
+@pytest.fixture(scope="module")
+def world():
+    walls = building()
+    poses = loop_poses()
+    rng = np.random.default_rng(3)
+    scans = [ray_cast(x, y, t, walls) + rng.normal(0, 0.01, 181) * 1.0 for x, y, t in poses]
+    return walls, poses, [np.where(s > 0.05, s, 0.0) for s in scans]
+
+
+def test_settings_from_the_data(world):
+    _, _, scans = world
+    points = [scan_points(s) for s in scans]
+    measured = measure_scans(points)
+    assert measured["planar"] and measured["points_per_scan"] > 150
+    derived = derive_settings(measured, points)
+    assert derived["voxel"] == pytest.approx(np.clip(0.01 * measured["p95_range"], 0.03, 1.5), abs=1e-4)
+    assert derived["normal_radius"] == pytest.approx(4 * derived["voxel"], abs=1e-3)
+    assert 10 <= derived["min_points"] <= 50 and derived["min_points"] < derived["points_after_voxel"]
+    assert derive_settings(measured, points, voxel=0.5)["voxel"] == 0.5  # a user's voxel wins
+    cloud3d = np.random.default_rng(0).normal(size=(500, 3)) * [20, 20, 2]
+    three_d = measure_scans([cloud3d])
+    assert not three_d["planar"] and "grid_resolution" not in derive_settings(three_d)
+
+
+def test_submap_chain_stops_at_a_failed_link_and_at_the_radius():
+    links = np.stack([se2(1.0, 0.0, 0.1)] * 9)
+    ok = np.ones(9, bool)
+    ok[6] = False  # frames 6 and 7 are not linked
+    members = dict(submap_members(4, links, ok, radius=10.0, max_frames=10))
+    assert sorted(members) == [0, 1, 2, 3, 4, 5, 6]
+    np.testing.assert_allclose(members[6], links[4] @ links[5])
+    np.testing.assert_allclose(members[3], se2_inv(links[3]))
+    assert sorted(dict(submap_members(4, links, ok, radius=2.5, max_frames=10))) == [2, 3, 4, 5, 6]
+    scans = [np.array([[1.0, 0.0], [1.0, 0.05]])] * 10
+    pts, frames = build_submap(0, scans, links, ok, radius=1.5, max_frames=3, voxel=0.5)
+    assert frames == [0, 1] and len(pts) == 2  # the two frames' points fall into two voxels
+    np.testing.assert_allclose(voxelise_xy(np.array([[0.1, 0.1], [0.2, 0.2], [5.0, 5.0]]), 1.0),
+                               [[0.15, 0.15], [5.0, 5.0]])
+
+
+def _params(scans) -> co.MatchParams:
+    points = [scan_points(s) for s in scans]
+    return co.params_from_settings(derive_settings(measure_scans(points), points))
+
+
+@pytest.mark.parametrize("dx, dy, dyaw", [(0.9, -0.6, 2.6), (-1.8, 0.4, -1.2), (0.0, 0.0, math.pi)])
+def test_correlative_match_recovers_a_pose_from_any_heading(world, dx, dy, dyaw):
+    walls, _, scans = world
+    p = _params(scans)
+    x, y, yaw = 9.0, 2.0, 0.3
+    ref = ray_cast(x, y, yaw, walls)
+    ref_pts = np.concatenate([transform_xy(se2(0, 0, k * math.pi / 2),
+                                           scan_points(ray_cast(x, y, yaw + k * math.pi / 2, walls))[:, :2])
+                              for k in range(4)])  # four scans turned on the spot: a 360-degree "submap"
+    fld = co.likelihood_field(ref_pts, p)
+    qx, qy, qyaw = x + dx, y + dy, yaw + dyaw
+    query = co.prepare_query(scan_points(ray_cast(qx, qy, qyaw, walls))[:, :2], p)
+    res = co.match(query, fld, p)
+    truth = se2_inv(se2(x, y, yaw)) @ se2(qx, qy, qyaw)  # query frame into the map's frame
+    err = se2_inv(truth) @ res["pose"]
+    assert res["ok"] and res["likelihood"] > 0.8 and res["score"] > 0.9
+    assert math.hypot(*err[:2, 2]) < 0.15 and abs(math.atan2(err[1, 0], err[0, 0])) < math.radians(2)
+    assert len(ref) == 181
+    mirror = co.match(co.prepare_query(co.mirrored(query.points), p), fld, p)
+    assert mirror["likelihood"] < res["likelihood"] - 0.1  # the clutter is not mirror-symmetric
+
+
+def test_too_few_points_is_a_reason_not_a_crash(world):
+    p = _params(world[2])
+    res = co.match(co.prepare_query(np.zeros((3, 2)), p), co.likelihood_field(np.zeros((0, 2)), p), p)
+    assert not res["ok"] and res["reason"].startswith("too few points")
+
+
+def test_null_pairs_and_threshold():
+    runs = np.zeros(100, np.int64)
+    far = null_pairs(runs, 5, 50, seed=1, kind="far")
+    assert len(far) == 50 and np.all(far[:, 1] - far[:, 0] > 10)
+    mirror = null_pairs(runs, 5, 50, seed=1, kind="mirror")
+    gaps = mirror[:, 1] - mirror[:, 0]
+    assert len(mirror) == 50 and (gaps <= 5).sum() == 25 and np.all((gaps <= 5) | (gaps > 10))
+    np.testing.assert_array_equal(null_pairs(runs, 5, 50, seed=1), mirror)  # seeded
+    scores = np.linspace(0, 1, 101)
+    assert null_threshold(scores, 0.1) == pytest.approx(0.9)
+    assert null_threshold(np.zeros(0), 0.1) == math.inf
+
+
+def test_failure_warning_names_the_reason_and_the_setting():
+    line = failure_warning("calibrate", 30, 100, {"too few points": 50, "weak registration": 3})
+    assert "30 of 100" in line and "too few points" in line and "ingest.planar_voxel" in line
+    assert failure_warning("calibrate", 10, 100, {"too few points": 10}) is None
+
+
+class _Env(SimpleNamespace):
+    pass
+
+
+def _env(spec=None):
+    log = logging.getLogger("test_correlative")
+    return _Env(executor=SimpleNamespace(map=lambda fn, items: [fn(x) for x in items]),
+                progress=lambda it, total=None, desc="": it, log=log, dataset=spec, epoch=1, elapsed=lambda: 1.0)
+
+
+def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
+    """ingest -> calibrate -> verify on a synthetic CARMEN log: revisits from the opposite heading verified
+    with the right pose, far pairs rejected."""
+    from schemas.config import PipelineConfig
+    from stages import calibrate, ingest, verify
+    from stages.io.dataset import open_dataset
+
+    _, poses, scans = world
+    lines = []
+    for k, ((x, y, t), r) in enumerate(zip(poses, scans)):
+        lines.append(f"FLASER {len(r)} " + " ".join(f"{v:.3f}" for v in r) + f" {x} {y} {t} {x} {y} {t} {k} h {k}")
+    log = tmp_path / "synthetic.log.gz"
+    log.write_bytes(gzip.compress(("\n".join(lines) + "\n").encode()))
+    spec = open_dataset(log)
+    conf = PipelineConfig().model_dump()
+    conf["ingest"]["min_spacing"] = 0.0
+    conf["verify"]["null_pairs"] = 100
+    conf["verify"]["false_accept_rate"] = 0.01
+    frames, cal, ver = tmp_path / "frames", tmp_path / "cal", tmp_path / "ver"
+    for d in (frames, cal, ver):
+        d.mkdir()
+    ingest.main(conf, {}, frames, _env(spec))
+    meta = json.loads((frames / "meta.json").read_text())
+    assert meta["sensor_settings"]["planar"] and meta["sensor_settings"]["voxel"] < 0.3
+    summary = calibrate.main(conf, {"frames": frames}, cal, _env())
+    assert summary["matcher"] == "correlative" and summary["frames_unlinked"] == 0
+    n = len(poses)
+    half = n // 2
+    xy = poses[:, :2]
+    true = [(i, j) for i in range(half) for j in range(half + 10, n) if np.hypot(*(xy[i] - xy[j])) < 0.6][::3]
+    false = [(i, j) for i in range(0, half, 2) for j in range(half + 10, n, 5) if np.hypot(*(xy[i] - xy[j])) > 6]
+    pairs = np.array(true + false)
+    pq.write_table(pa.table({"src": pairs[:, 0], "dst": pairs[:, 1],
+                             "feature_distance": np.zeros(len(pairs), np.float32)}), tmp_path / "candidates.parquet")
+    out = verify.main(conf, {"frames": frames, "candidates": tmp_path, "calibration": cal}, ver, _env())
+    table = pq.read_table(ver / "verified.parquet").to_pandas()
+    accepted = table.accepted.values
+    is_true = np.arange(len(pairs)) < len(true)
+    assert out["matcher"] == "correlative" and len(true) >= 5 and len(false) >= 20
+    rel = np.stack(table.relative_pose.values).reshape(-1, 4, 4)
+    gt = np.stack([se2_inv(se2(*poses[a])) @ se2(*poses[b]) for a, b in pairs])
+    pose_ok = np.hypot(rel[:, 0, 3] - gt[:, 0, 2], rel[:, 1, 3] - gt[:, 1, 2]) < 0.3
+    assert pose_ok[is_true].mean() >= 0.8  # the matcher finds the opposite-heading revisits
+    # the mirror null of this rather symmetric ring of corridors sets a strict threshold: a share of the
+    # revisits passes, hardly any far pair does, and every accepted revisit carries the right pose
+    assert accepted[is_true].mean() >= 0.3 and accepted[~is_true].mean() <= 0.05
+    assert pose_ok[is_true & accepted].all()
+    assert (table.threshold.values == table.threshold.values[0]).all()  # one threshold per sequence
+
+
+def test_real_carmen_scans_get_a_usable_voxel():
+    log = CARMEN / "aces-corrected.log.gz"
+    if not log.is_file():
+        pytest.skip(f"real data not present at {log}")
+    from stages.io.carmen import _parse_carmen_log
+
+    points = [s[0] for s in _parse_carmen_log(log)]
+    derived = derive_settings(measure_scans(points), points)
+    assert derived["planar"] and 0.05 < derived["voxel"] < 0.2 and derived["points_after_voxel"] > 80
