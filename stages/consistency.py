@@ -86,6 +86,10 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                "seconds": {k: round(v, 3) for k, v in result.seconds.items()}}
     if panorama:
         env.log.info("consistency: panorama closures constrain the heading only (no metric translation)")
+    if len(src) >= 10 and result.consistent.mean() < 0.5:
+        env.log.warning("consistency: %d of %d verified closures rejected: either verification let many wrong "
+                        "ones through or the odometry (%s) drifts too far for the check to judge them",
+                        int((~result.consistent).sum()), len(src), source)
     if source == "registrations" and gaps.any():
         env.log.warning("consistency: %d of %d frames have no successful registration to an earlier frame; "
                         "the odometry repeats the previous pose there", int(gaps.sum()), len(gaps))

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-VERSION = 1
+VERSION = 2  # 2: precision of the closures the consistency stage kept, ATE of its trajectories
 SECTIONS = ("evaluate",)
 KS = (1, 5, 10)
 
@@ -65,6 +65,11 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         edge_stats[kind] = _scalars(edge_precision(pairs, positions, cfg["radius"]))
         dist = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1) if len(pairs) else np.zeros(0)
         correct_by_kind[kind] = (pairs, dist <= cfg["radius"])
+    kept = edges.filter(pc.fill_null(pc.equal(edges.column("consistent"), True), False))
+    if kept.num_rows or edges.filter(pc.equal(edges.column("consistent"), False)).num_rows:
+        pairs = np.stack([kept.column("src").to_numpy(), kept.column("dst").to_numpy()], axis=1).reshape(-1, 2)
+        edge_stats["verified, consistent"] = _scalars(edge_precision(pairs, positions, cfg["radius"]))
+    trajectory = _trajectory_errors(inputs["export"] / "export", poses)
     non_temporal = edges.filter(pc.not_equal(edges.column("kind"), "temporal"))
     nt_pairs = np.stack([non_temporal.column("src").to_numpy(), non_temporal.column("dst").to_numpy()],
                         axis=1).reshape(-1, 2)
@@ -78,6 +83,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                          "n_without_ground_truth": final["recall"]["n_without_ground_truth"],
                          "n_diverse_gt": final["hd"]["n_diverse_gt"]},
                "per_epoch": epoch_rows, "edges": edge_stats, "revisit_coverage": coverage,
+               "trajectory": trajectory,
                "settings": {"radius": cfg["radius"], "exclude_window": cfg["exclude_window"],
                             "variant": env.variant, "frames": len(positions)}}
     metrics["final"] = _scalars(metrics["final"])
@@ -102,9 +108,24 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     tables = [("per epoch", epoch_rows),
               ("edges", [{"kind": k, **v} for k, v in edge_stats.items()]),
               ("revisit coverage", [{"edges": k, **v} for k, v in coverage.items()])]
+    if trajectory:
+        tables.append(("trajectory ATE (m, rigid alignment)", [trajectory]))
     report.write_html_report(out / "report.html", f"tfvpr-pipeline report: {env.dataset.name} ({env.variant})",
                              metrics["final"], images, tables)
     return metrics["final"]
+
+
+def _trajectory_errors(export_dir: Path, poses: np.ndarray) -> dict:
+    """ATE (rigid alignment, no scale) of export's odometry and optimised trajectories, when written."""
+    from stages.geometry.posegraph import ate_rigid
+    from stages.io.textfiles import read_pose_file
+
+    out = {}
+    for name in ("odometry", "optimized"):
+        path = export_dir / f"poses_{name}.txt"
+        if path.is_file():
+            out[f"ate_{name}_m"] = round(ate_rigid(read_pose_file(path), poses), 4)
+    return out
 
 
 def _query_examples(path: Path, env, retrieved: np.ndarray, gt: tuple, count: int) -> bool:

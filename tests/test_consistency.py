@@ -68,10 +68,11 @@ def fake_upstream(tmp: Path, gt: np.ndarray, rng, dataset_odometry: np.ndarray |
     good = [True] * 12 + [False] * 4
     rel = [(_inv(gt[a]) @ gt[b] if ok else se2(0.2, 0.1, 0.05)).reshape(16) for a, b, ok in zip(src, dst, good)]
     k = len(src)
-    decisions = pa.table({"src": src, "dst": dst, "accepted": [True] * k, "score": [0.8] * k, "rmse": [0.1] * k,
-                          "inliers": [-1] * k, "threshold": [0.5] * k, "yaw": [0.0] * k,
-                          "feature_distance": [0.3] * k, "epoch": [1] * k, "reason": [""] * k,
-                          "relative_pose": rel}, schema=DECISIONS_SCHEMA)
+    columns = {"src": src, "dst": dst, "accepted": [True] * k, "score": [0.8] * k, "rmse": [0.1] * k,
+               "inliers": [-1] * k, "threshold": [0.5] * k, "yaw": [0.0] * k, "feature_distance": [0.3] * k,
+               "epoch": [1] * k, "reason": [""] * k, "relative_pose": rel}
+    decisions = pa.table({f.name: pa.array(columns[f.name], f.type) if f.name in columns else pa.nulls(k, f.type)
+                          for f in DECISIONS_SCHEMA}, schema=DECISIONS_SCHEMA)  # columns this test does not set: null
     empty = (np.zeros(n + 1, np.int64), np.zeros(0, np.int64))
     save_labels(labels, {"temporal": empty, "pos": empty, "nonneg": empty}, decisions)
     return {"frames": frames_dir, "calibration": calib, "labels": labels}, np.array(good)
@@ -124,10 +125,12 @@ def test_export_leaves_rejected_closures_out_of_g2o_and_deepmapping2_unless_kept
     from stages.io.formats import edges_schema
 
     pose = np.eye(4).reshape(16).tolist()
-    edges = pa.table({"src": [0, 0, 1], "dst": [1, 4, 5], "kind": ["temporal", "verified", "verified"],
-                      "feature_distance": [0.1] * 3, "score": [None, 0.9, 0.8], "rmse": [None, 0.1, 0.1],
-                      "inliers": [None] * 3, "epoch": [None, 1, 1], "relative_pose": [None, pose, pose],
-                      "consistent": [None, True, False]}, schema=edges_schema())
+    columns = {"src": [0, 0, 1], "dst": [1, 4, 5], "kind": ["temporal", "verified", "verified"],
+               "feature_distance": [0.1] * 3, "score": [None, 0.9, 0.8], "rmse": [None, 0.1, 0.1],
+               "inliers": [None] * 3, "epoch": [None, 1, 1], "relative_pose": [None, pose, pose],
+               "consistent": [None, True, False]}
+    edges = pa.table({f.name: pa.array(columns[f.name], f.type) if f.name in columns else pa.nulls(3, f.type)
+                      for f in edges_schema()}, schema=edges_schema())
     conf = {"export": {"information_scale": 100.0, "group_size": 4}, "temporal": {"window": 1},
             "consistency": {"keep_rejected": False}}
     for keep, expected in ((False, {(0, 4)}), (True, {(0, 4), (1, 5)})):
@@ -175,6 +178,10 @@ def test_small_run_exports_consistency_and_trajectories(small_lidar_run):
     summary = json.loads(next((small_lidar_run / "cache" / "consistency").glob("*/summary.json")).read_text())
     assert summary["dof"] == 6 and summary["closures"] == int(verified.sum())
     assert summary["consistent"] == int(np.sum(consistent.to_numpy(zero_copy_only=False)[verified].astype(bool)))
+    metrics = json.loads((small_lidar_run / "report" / "metrics.json").read_text())  # evaluate reads them back
+    assert metrics["trajectory"] == {"ate_odometry_m": summary["ate_odometry_m"],
+                                     "ate_optimized_m": summary["ate_optimized_m"]}
+    assert metrics["edges"]["verified, consistent"]["n_edges"] == summary["consistent"]
 
 
 def test_carmen_and_generic_layouts_bring_their_odometry(tmp_path, shared_data):
