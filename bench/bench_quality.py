@@ -22,11 +22,19 @@ VARIANTS = ("sptm", "sptm+a", "sptm+f", "tfvpr", "supervised", "baseline")
 BASELINES = {"lidar": "scancontext", "carmen": "scancontext", "panorama": "vlad", "kitti00": "scancontext",
              "kitti05": "scancontext", "reverse": "scancontext"}  # "baseline" per dataset
 KITTI = ROOT.parent / "shared" / "data" / "kitti_trajectories"
-# beside the defaults, on the short LiDAR sequence: longer training, and the yaw-invariant pooling of
-# PointNetVLAD (net.yaw_orbit = 4); (variant, label, extra CLI arguments)
+# beside the defaults (polar backbone, candidates from the learned and the training-free space): the
+# PointNetVLAD backbone with learned candidates only (the pipeline before issue 13), the polar backbone with
+# learned candidates only, and on the short LiDAR sequence longer training and PointNetVLAD's yaw-invariant
+# pooling (net.yaw_orbit = 4); (variant, label, extra CLI arguments)
+POINTNET = ["--set", "net.backbone=pointnetvlad"]
+LEARNED_ONLY = ["--set", 'expand.sources=["learned"]']
+ROUTE_EXTRA = [("tfvpr", "pointnetvlad, learned candidates only", POINTNET + LEARNED_ONLY),
+               ("sptm", "pointnetvlad", POINTNET),
+               ("tfvpr", "learned candidates only", LEARNED_ONLY)]
 EXTRA = {"lidar": [("sptm", "10 epochs", ["--epochs", "10"]), ("tfvpr", "10 epochs", ["--epochs", "10"]),
-                   ("sptm", "yaw_orbit 4", ["--set", "net.yaw_orbit=4"]),
-                   ("tfvpr", "yaw_orbit 4", ["--set", "net.yaw_orbit=4"])]}
+                   ("sptm", "pointnetvlad yaw_orbit 4", POINTNET + ["--set", "net.yaw_orbit=4"]),
+                   ("tfvpr", "pointnetvlad yaw_orbit 4", POINTNET + ["--set", "net.yaw_orbit=4"]), *ROUTE_EXTRA],
+         "kitti00": ROUTE_EXTRA, "kitti05": ROUTE_EXTRA, "reverse": ROUTE_EXTRA}
 CARMEN = ROOT.parent / "shared" / "data" / "carmen" / "fhw-corrected.log.gz"
 
 
@@ -82,6 +90,7 @@ def main() -> None:
     parser.add_argument("--datasets", nargs="+", default=["lidar:300", "panorama:100", "carmen"])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
     parser.add_argument("--epochs", type=int, default=None, help="default: the pipeline default")
+    parser.add_argument("--extra", nargs="*", default=None, help="labels of the extra rows to run (default: all)")
     args = parser.parse_args()
     previous = RESULTS / "quality.json"
     tables = json.loads(previous.read_text())["tables"] if previous.is_file() else {}  # other datasets/variants kept
@@ -95,10 +104,10 @@ def main() -> None:
         epochs = ["--epochs", args.epochs] if args.epochs else []
         runs = [(resolve(v, spec), resolve(v, spec), epochs) for v in args.variants]
         runs += [(v, f"{v} ({what})", extra) for v, what, extra in EXTRA.get(kind, [])
-                 if v in args.variants and not args.epochs]
+                 if v in args.variants and not args.epochs and (args.extra is None or what in args.extra)]
         order = [resolve(v, spec) for v in VARIANTS] + [f"{v} ({what})" for v, what, _ in EXTRA.get(kind, [])]
         for variant, name, extra in runs:
-            slug = name.replace(" (", "-").replace(")", "").replace(" ", "-")
+            slug = name.replace(" (", "-").replace(")", "").replace(", ", "-").replace(" ", "-")
             run_dir = ROOT / "runs" / "bench" / f"quality-{spec.replace(':', '-')}-{slug}"
             if run_dir.exists():
                 shutil.rmtree(run_dir)

@@ -93,16 +93,27 @@ def run_one(modality: str, args: argparse.Namespace) -> dict:
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
+        backbone = "pointnetvlad"
         if modality == "lidar":
             inputs = lidar_frames(args.frames, args.points, rng)
             widths = (32, 64, 128)
+        elif modality == "polar":  # the default LiDAR backbone: polar images (24 x 60) of the same clouds
+            from schemas.config import IngestConfig
+            from stages.io.polar import polar_image
+
+            cfg = IngestConfig()
+            clouds = lidar_frames(args.frames, args.points, rng) * 25.0
+            inputs = np.stack([polar_image(c, cfg.polar_rings, cfg.polar_sectors, cfg.min_range, cfg.max_range)
+                               for c in clouds])
+            widths, backbone, modality = (16, 32, 64, 128), "polar", "lidar"
         else:
             inputs = panorama_frames(args.frames, args.height, args.width, rng, Path(tmp) / "pano.npy")
             widths = (16, 32, 64, 128)
         make_seconds = time.perf_counter() - t0
         csr = temporal_csr(args.frames, window=5, factor=2.0)
         torch.manual_seed(0)
-        model = build_network(modality, widths, clusters=16, out_dim=256, input_shape=inputs.shape[1:])
+        model = build_network(modality, widths, clusters=16, out_dim=256, input_shape=inputs.shape[1:],
+                              backbone=backbone)
         optimizer = make_optimizer(model, lr=1e-4)
         epochs = []
         for epoch in range(args.epochs):
@@ -115,7 +126,7 @@ def run_one(modality: str, args: argparse.Namespace) -> dict:
         t0 = time.perf_counter()
         descriptors = embed(model, inputs, batch_size=64)
         embed_seconds = time.perf_counter() - t0
-    return {"modality": modality, "frames": args.frames, "input_shape": list(inputs.shape[1:]),
+    return {"modality": modality if backbone != "polar" else "lidar (polar)", "frames": args.frames, "input_shape": list(inputs.shape[1:]),
             "parameters": sum(p.numel() for p in model.parameters()), "threads": args.threads,
             "data_seconds": round(make_seconds, 2), "epochs": epochs,
             "seconds_per_epoch": round(float(np.mean([e["seconds"] for e in epochs])), 2),
@@ -131,7 +142,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=2000, help="N frames (every frame is a query)")
     parser.add_argument("--epochs", type=int, default=1)
-    parser.add_argument("--modality", choices=["both", "lidar", "panorama"], default="both")
+    parser.add_argument("--modality", choices=["all", "both", "lidar", "polar", "panorama"], default="all",
+                        help="lidar = PointNetVLAD, polar = the polar backbone; both = lidar + panorama; all = the three")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument("--points", type=int, default=1024, help="points per cloud")
     parser.add_argument("--height", type=int, default=64)
@@ -142,7 +154,8 @@ def main() -> None:
     if args.child:
         print(json.dumps(run_one(args.modality, args)))
         return
-    modalities = ["lidar", "panorama"] if args.modality == "both" else [args.modality]
+    modalities = {"both": ["lidar", "panorama"], "all": ["polar", "lidar", "panorama"]}.get(args.modality,
+                                                                                       [args.modality])
     results = []
     for modality in modalities:  # a fresh process each: its own peak RSS
         cmd = [sys.executable, __file__, "--child", "--modality", modality, "--frames", str(args.frames),

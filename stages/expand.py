@@ -1,4 +1,9 @@
-"""Expand: the epoch's embedding (made by train, or describe for a baseline), faiss top-k, candidates under tau_i."""
+"""Expand: candidate pairs for verification from one or two descriptor spaces.
+
+learned: the epoch's embedding (made by train, or describe for a baseline), faiss top-k, candidates under
+tau_i (the TF-VPR rule). training_free (default on for the learned variants): also the top-k neighbours of
+the modality's training-free descriptor (the describe entry: Scan Context ring key + column-shift re-rank,
+or ORB-VLAD), which no epoch changes. Deduplicated; `proposed_by` says which space proposed each pair."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -8,27 +13,42 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stages.learning.labels import load_labels
-from stages.retrieval.neighbours import feature_candidates
+from stages.retrieval.neighbours import feature_candidates, pair_distances, top_k_pairs, union_pairs
 
-VERSION = 1
+VERSION = 2  # 2: a second, training-free source of candidates; proposed_by
 SECTIONS = ("expand",)
 
-CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32())])
+CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32()),
+                               ("proposed_by", pa.string())])
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg = conf["expand"]
     from stages.describe import load_descriptors
 
+    # a training-free variant's own descriptor is the training-free space (plan: space = "training_free")
+    space = conf.get("space", "learned")
     descriptors = load_descriptors(inputs["model"])
     sets, decisions = load_labels(inputs["labels"])
     n = len(descriptors)
     decided = (decisions.column("src").to_numpy() * n + decisions.column("dst").to_numpy()).astype(np.int64)
-    found = feature_candidates(descriptors, sets["temporal"], sets["nonneg"], top_k=cfg["top_k"],
-                               tau_rule=cfg["tau_rule"], max_per_frame=cfg["max_candidates_per_frame"],
-                               exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"],
-                               chunk=cfg["chunk_frames"], progress=env.progress)
-    table = pa.table({k: found[k] for k in ("src", "dst", "feature_distance")}, schema=CANDIDATES_SCHEMA)
+    learned = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    tau = np.full(n, np.nan, dtype=np.float32)
+    if "learned" in cfg["sources"] or space == "training_free":
+        found = feature_candidates(descriptors, sets["temporal"], sets["nonneg"], top_k=cfg["top_k"],
+                                   tau_rule=cfg["tau_rule"], max_per_frame=cfg["max_candidates_per_frame"],
+                                   exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"],
+                                   chunk=cfg["chunk_frames"], progress=env.progress)
+        learned, tau = (found["src"], found["dst"]), found["tau"]
+    free = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if "free" in inputs and "training_free" in cfg["sources"]:
+        free = top_k_pairs(load_descriptors(inputs["free"]), sets["nonneg"], cfg["training_free_k"],
+                           exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"], chunk=cfg["chunk_frames"])
+    src, dst, proposed = union_pairs(n, learned, free, names=(space, "training_free"))
+    distance = pair_distances(descriptors, src, dst) if len(src) else np.zeros(0, np.float32)
+    table = pa.table({"src": src, "dst": dst, "feature_distance": distance.astype(np.float32),
+                      "proposed_by": pa.array(proposed.tolist(), pa.string())}, schema=CANDIDATES_SCHEMA)
     pq.write_table(table, out / "candidates.parquet")
-    np.save(out / "tau.npy", found["tau"])
-    return {"candidates": table.num_rows, "brute_force_pairs": n * (n - 1) // 2}
+    np.save(out / "tau.npy", tau)
+    counts = {name: int((proposed == name).sum()) for name in ("learned", "training_free", "both")}
+    return {"candidates": table.num_rows, "proposed_by": counts, "brute_force_pairs": n * (n - 1) // 2}

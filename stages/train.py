@@ -20,12 +20,20 @@ def epoch_seed(seed: int, epoch: int) -> int:
     return int.from_bytes(hashlib.sha256(f"{seed}:{epoch}".encode()).digest()[:4], "little")
 
 
+def input_file(modality: str, net: dict) -> str:
+    """The ingest file the network reads: polar images for the polar backbone, else net_input.npy."""
+    return "polar_input.npy" if modality == "lidar" and net["backbone"] == "polar" else "net_input.npy"
+
+
 def build_model(modality: str, net: dict, input_shape: tuple[int, ...]):
     from stages.learning.nets import build_network
 
-    widths = net["point_widths"] if modality == "lidar" else net["image_widths"]
+    if modality == "lidar":
+        widths = net["polar_widths"] if net["backbone"] == "polar" else net["point_widths"]
+    else:
+        widths = net["image_widths"]
     return build_network(modality, tuple(widths), net["clusters"], net["out_dim"], input_shape=input_shape,
-                         yaw_orbit=net["yaw_orbit"])
+                         yaw_orbit=net["yaw_orbit"], backbone=net["backbone"])
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
@@ -37,7 +45,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg, net = conf["train"], conf["net"]
     meta = json.loads((inputs["frames"] / "meta.json").read_text())
     modality = meta["modality"]
-    data = np.load(inputs["frames"] / "net_input.npy", mmap_mode="r")
+    data = np.load(inputs["frames"] / input_file(modality, net), mmap_mode="r")
     sets, _ = load_labels(inputs["labels"])
     seed = epoch_seed(conf["seed"], env.epoch)
     torch.manual_seed(seed)

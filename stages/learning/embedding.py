@@ -8,16 +8,19 @@ import numpy as np
 from schemas.errors import DatasetError
 
 
-def network_input(raw: np.ndarray, index: int, modality: str, p: dict) -> np.ndarray:
+def network_input(raw: np.ndarray, index: int, modality: str, p: dict, backbone: str = "pointnetvlad") -> np.ndarray:
     from stages.io.frames import cloud_network_input, panorama_network_input
+    from stages.io.polar import polar_image
 
+    if modality == "lidar" and backbone == "polar":
+        return polar_image(raw, p["polar_rings"], p["polar_sectors"], p["min_range"], p["max_range"])
     if modality == "lidar":
         return cloud_network_input(raw, p["lidar_points"], p["min_range"], p["max_range"], seed=index)
     return panorama_network_input(raw, p["panorama_height"], p["panorama_width"])
 
 
 def embed_dataset(model_dir: Path, dataset_dir: Path, out: Path, batch: int = 64, topic: str = "") -> tuple[int, int]:
-    from stages.learning.nets import load_model
+    from stages.learning.nets import backbone_of, load_model
     from stages.io.dataset import load_frame, open_dataset
     from stages.learning.training import embed
 
@@ -30,7 +33,7 @@ def embed_dataset(model_dir: Path, dataset_dir: Path, out: Path, batch: int = 64
         raise DatasetError(f"the model was trained on {extra['modality']} data, this dataset is {spec.modality}",
                            where=dataset_dir)
     params = extra["ingest"]
-    inputs = np.stack([network_input(load_frame(spec, i), i, spec.modality, params)
+    inputs = np.stack([network_input(load_frame(spec, i), i, spec.modality, params, backbone_of(model))
                        for i in range(len(spec.frames))]).astype(np.float32)
     descriptors = embed(model, inputs, batch_size=batch).astype(np.float32)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,7 @@ DECISIONS_SCHEMA = pa.schema([
     ("rmse", pa.float32()), ("inliers", pa.int32()), ("threshold", pa.float32()), ("yaw", pa.float32()),
     ("feature_distance", pa.float32()), ("epoch", pa.int32()), ("reason", pa.string()),
     ("relative_pose", pa.list_(pa.float64(), 16)),
+    ("proposed_by", pa.string()),  # learned | training_free | both (expand.sources)
 ])
 
 

@@ -1,5 +1,6 @@
-"""Descriptor networks of TF-VPR: PointNetVLAD for point clouds / 2D laser, a circular CNN + NetVLAD for
-panoramas; their JSON spec, save/load, and the two augmentations (yaw rotation, azimuth roll).
+"""Descriptor networks of TF-VPR: one circular CNN + NetVLAD on cylinder images (panoramas, and the polar
+images of LiDAR / 2D laser scans: the default `polar` backbone), and PointNetVLAD on points (the
+`pointnetvlad` backbone); their JSON spec, save/load, and the augmentations (yaw rotation, azimuth roll).
 
 PointNetVLAD alone is not yaw-invariant, and random-yaw augmentation does not make it so (a frame turned by
 180 degrees found itself first in 3 to 10 % of cases): with `yaw_orbit` K > 1 the cloud and its copies turned
@@ -123,7 +124,7 @@ class PointNetVLAD(nn.Module):
 class CircularConv2d(nn.Module):
     """3x3-style convolution padded circularly along W (azimuth wraps) and with zeros along H."""
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1):
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int | tuple = 1):
         super().__init__()
         self.pad = kernel_size // 2
         self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, stride=stride, padding=0)
@@ -134,27 +135,31 @@ class CircularConv2d(nn.Module):
         return self.conv(x)
 
 
-class PanoramaNetVLAD(nn.Module):
-    """(B, 3, H, W) normalised equirectangular panorama -> (B, out_dim) unit descriptors.
+class CylinderNetVLAD(nn.Module):
+    """(B, C, H, W) image on a cylinder (W = azimuth, wrapping) -> (B, out_dim) unit descriptors: the network
+    of panoramas (C = 3, normalised RGB) and of LiDAR / 2D laser polar images (C channels, rings x sectors).
 
-    Per width: a stride-2 and a stride-1 circular convolution. The feature map is exactly equivariant to a
-    horizontal roll by a multiple of `stride` (= 2 ** len(widths)) pixels when W is divisible by it, and
-    NetVLAD pools all positions, so a heading change barely moves the descriptor."""
-
-    modality = "panorama"
+    Per width: a stride-2 and a stride-1 circular convolution; `azimuth_stride` is the stride of the first one
+    along W (2 for panoramas; 1 for polar images, which keep every sector). The feature map is exactly
+    equivariant to a circular shift of the columns by a multiple of azimuth_stride ** len(widths) when W is
+    divisible by it, and NetVLAD pools all positions in any order, so the descriptor is exactly invariant to
+    such a shift: with azimuth_stride 1, to a turn of the sensor by any whole number of sectors."""
 
     def __init__(self, widths: tuple[int, ...] = (16, 32, 64, 128), clusters: int = 16, out_dim: int = 256,
-                 input_shape: tuple[int, ...] | None = None):
+                 input_shape: tuple[int, ...] | None = None, azimuth_stride: int = 2, modality: str = "panorama"):
         super().__init__()
+        self.modality = modality
         self.widths = tuple(int(w) for w in widths)
         self.clusters = int(clusters)
         self.out_dim = int(out_dim)
         self.input_shape = tuple(input_shape) if input_shape else (3, *DEFAULT_PANORAMA_HW)
-        self.stride = 2 ** len(self.widths)
+        self.azimuth_stride = int(azimuth_stride)
+        self.stride = self.azimuth_stride ** len(self.widths)
         layers: list[nn.Module] = []
-        channels = 3
+        channels = int(self.input_shape[0])
         for width in self.widths:
-            layers += [CircularConv2d(channels, width, stride=2), nn.BatchNorm2d(width), nn.ReLU(inplace=True),
+            layers += [CircularConv2d(channels, width, stride=(2, self.azimuth_stride)), nn.BatchNorm2d(width),
+                       nn.ReLU(inplace=True),
                        CircularConv2d(width, width, stride=1), nn.BatchNorm2d(width), nn.ReLU(inplace=True)]
             channels = width
         self.cnn = nn.Sequential(*layers)
@@ -168,20 +173,41 @@ class PanoramaNetVLAD(nn.Module):
         return self.head(self.features(images).flatten(2))
 
 
-_NETWORKS = {"lidar": PointNetVLAD, "panorama": PanoramaNetVLAD}
+def PanoramaNetVLAD(widths: tuple[int, ...] = (16, 32, 64, 128), clusters: int = 16, out_dim: int = 256,
+                    input_shape: tuple[int, ...] | None = None) -> CylinderNetVLAD:
+    """The panorama network: CylinderNetVLAD on (3, H, W) RGB, stride 2 along the azimuth."""
+    return CylinderNetVLAD(widths, clusters, out_dim, input_shape, azimuth_stride=2, modality="panorama")
+
+
+BACKBONES = ("polar", "pointnetvlad")  # LiDAR / 2D laser; panoramas always use the cylinder network
+
+
+def backbone_of(model: nn.Module) -> str:
+    if isinstance(model, PointNetVLAD):
+        return "pointnetvlad"
+    return "polar" if model.modality == "lidar" else "cylinder"
 
 
 def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim: int,
-                  input_shape: tuple[int, ...] | None = None, yaw_orbit: int = 1) -> nn.Module:
-    """A fresh network; its initial weights come from torch's global seed (torch.manual_seed before)."""
-    if modality not in _NETWORKS:
+                  input_shape: tuple[int, ...] | None = None, yaw_orbit: int = 1,
+                  backbone: str = "pointnetvlad") -> nn.Module:
+    """A fresh network; its initial weights come from torch's global seed (torch.manual_seed before).
+    LiDAR: backbone "pointnetvlad" on (P, 3) points or "polar" on (C, rings, sectors) polar images."""
+    if modality not in MODALITIES:
         raise PipelineError(f"unknown modality {modality!r}; expected one of {MODALITIES}", where="modality")
     if not widths or any(int(w) < 1 for w in widths) or int(clusters) < 1 or int(out_dim) < 1:
         raise PipelineError(f"invalid network sizes widths={tuple(widths)} clusters={clusters} out_dim={out_dim}",
                             where="net")
-    if modality == "lidar":
+    if modality == "lidar" and backbone == "pointnetvlad":
         return PointNetVLAD(tuple(widths), clusters, out_dim, input_shape, yaw_orbit=yaw_orbit)
-    return _NETWORKS[modality](tuple(widths), clusters, out_dim, input_shape)
+    if modality == "lidar" and backbone == "polar":
+        if not input_shape or len(input_shape) != 3:
+            raise PipelineError(f"the polar backbone needs input_shape (C, rings, sectors), got {input_shape}",
+                                where="net.backbone")
+        return CylinderNetVLAD(tuple(widths), clusters, out_dim, input_shape, azimuth_stride=1, modality="lidar")
+    if modality == "lidar":
+        raise PipelineError(f"unknown backbone {backbone!r}; expected one of {BACKBONES}", where="net.backbone")
+    return PanoramaNetVLAD(tuple(widths), clusters, out_dim, input_shape)
 
 
 def network_spec(model: nn.Module) -> dict[str, Any]:
@@ -190,6 +216,8 @@ def network_spec(model: nn.Module) -> dict[str, Any]:
             "clusters": model.clusters, "out_dim": model.out_dim, "input_shape": list(model.input_shape)}
     if getattr(model, "yaw_orbit", 1) > 1:
         spec["yaw_orbit"] = model.yaw_orbit
+    if backbone_of(model) == "polar":
+        spec["backbone"] = "polar"
     return spec
 
 
@@ -197,7 +225,7 @@ def network_from_spec(spec: dict[str, Any]) -> nn.Module:
     try:
         return build_network(spec["modality"], tuple(int(w) for w in spec["widths"]), int(spec["clusters"]),
                              int(spec["out_dim"]), tuple(int(s) for s in spec.get("input_shape") or ()) or None,
-                             yaw_orbit=int(spec.get("yaw_orbit", 1)))
+                             yaw_orbit=int(spec.get("yaw_orbit", 1)), backbone=spec.get("backbone", "pointnetvlad"))
     except (KeyError, TypeError, ValueError) as exc:
         raise PipelineError(f"invalid network spec ({type(exc).__name__}: {exc})", where=SPEC_FILE) from exc
 
@@ -276,6 +304,15 @@ def roll_azimuth(images: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     source = (torch.arange(width, device=images.device)[None, :] - shift.to(images.device).long()[:, None]) % width
     index = source[:, None, None, :].expand(images.shape)
     return torch.gather(images, -1, index)
+
+
+def roll_fraction(images: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """Turn polar images (B, C, H, W) by `shift` (B,) columns, fractions included: a whole-column circular
+    roll, then linear interpolation between neighbouring columns for the fraction."""
+    whole = torch.floor(shift)
+    frac = (shift - whole).to(images.dtype)[:, None, None, None]
+    base = roll_azimuth(images, whole.long())
+    return base * (1 - frac) + roll_azimuth(base, torch.ones_like(whole).long()) * frac
 
 
 def panorama_to_input(images: np.ndarray) -> np.ndarray:

@@ -17,7 +17,8 @@ import torch
 from torch import nn
 
 from schemas.errors import PipelineError
-from stages.learning.nets import atomic_write_bytes, load_into, load_state, network_spec, roll_azimuth, rotate_yaw
+from stages.learning.nets import (atomic_write_bytes, load_into, load_state, network_spec, roll_azimuth, roll_fraction,
+                                  rotate_yaw)
 
 # Sizes measured to train one epoch over 2,000 frames in well under 60 s on 2 CPU cores (bench/bench_train.py).
 DEFAULT_QUERIES_PER_BATCH = 16
@@ -82,9 +83,9 @@ def load_checkpoint(path: Path, model: nn.Module, optimizer: torch.optim.Optimiz
 
 
 def _frame_shape(modality: str, inputs: np.ndarray) -> None:
-    if modality == "lidar":
-        ok = inputs.ndim == 3 and inputs.shape[2] == 3
-        expected = "(N, P, 3)"
+    if modality == "lidar":  # points (pointnetvlad) or polar images (polar)
+        ok = (inputs.ndim == 3 and inputs.shape[2] == 3) or inputs.ndim == 4
+        expected = "(N, P, 3) or (N, C, rings, sectors)"
     elif modality == "panorama":
         ok = inputs.ndim == 4 and inputs.shape[1] == 3
         expected = "(N, 3, H, W)"
@@ -151,6 +152,9 @@ def _to_tensor(batch: np.ndarray, device: str) -> torch.Tensor:
 
 def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator) -> torch.Tensor:
     count = frames.shape[0]
+    if frames.ndim == 4 and modality == "lidar":  # polar images: a turn by any fraction of the sectors
+        shift = torch.from_numpy(rng.uniform(0.0, frames.shape[-1], size=count).astype(np.float32))
+        return roll_fraction(frames, shift.to(frames.device))
     if modality == "lidar":
         yaw = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, size=count).astype(np.float32))
         return rotate_yaw(frames, yaw.to(frames.device))

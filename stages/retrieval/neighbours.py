@@ -157,3 +157,36 @@ def feature_candidates(descriptors, temporal: CSR, not_negative: CSR, *, top_k: 
     code, src, dst, d = code[order], src[order], dst[order], d[order]
     first = np.r_[True, code[1:] != code[:-1]] if len(code) else np.zeros(0, dtype=bool)
     return {"src": src[first], "dst": dst[first], "feature_distance": d[first].astype(np.float32), "tau": tau}
+
+
+PROPOSED_BY = ("learned", "training_free", "both")
+
+
+def top_k_pairs(descriptors, not_negative: CSR, k: int, exclude_codes: np.ndarray | None = None,
+                exact_max_frames: int = 50_000, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest neighbours of every frame (no threshold) as undirected pairs src < dst, unique, outside
+    the temporal zone and the known positives, and not in `exclude_codes` (src * N + dst, already decided)."""
+    n = len(descriptors)
+    idx, dist = knn(descriptors, k, exact_max_frames, chunk)
+    rows = np.repeat(np.arange(n, dtype=np.int64), idx.shape[1])
+    cols = idx.ravel()
+    keep = (cols >= 0) & np.isfinite(dist.ravel())
+    rows, cols = rows[keep], cols[keep]
+    keep = ~csr_contains(not_negative, rows, cols)
+    src, dst = np.minimum(rows[keep], cols[keep]), np.maximum(rows[keep], cols[keep])
+    code = np.unique(src * n + dst)
+    if exclude_codes is not None and len(exclude_codes):
+        code = code[~np.isin(code, exclude_codes)]
+    return code // n, code % n
+
+
+def union_pairs(n: int, first: tuple[np.ndarray, np.ndarray], second: tuple[np.ndarray, np.ndarray],
+                names: tuple[str, str] = ("learned", "training_free")) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Deduplicated union of two pair lists (src < dst): (src, dst, proposed_by) with proposed_by one of the
+    two names or "both", sorted by src * n + dst."""
+    a = np.asarray(first[0], np.int64) * n + np.asarray(first[1], np.int64)
+    b = np.asarray(second[0], np.int64) * n + np.asarray(second[1], np.int64)
+    code = np.union1d(a, b)
+    in_a, in_b = np.isin(code, a), np.isin(code, b)
+    label = np.where(in_a & in_b, "both", np.where(in_a, names[0], names[1])).astype(object)
+    return code // n, code % n, label
