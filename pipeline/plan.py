@@ -50,14 +50,20 @@ def check_config(conf: PipelineConfig, n_frames: int, has_poses: bool, dataset_r
     temporal.check_length(n_frames, conf.temporal.window, conf.temporal.negative_factor, dataset_root)
 
 
-def _baseline_slice(conf: PipelineConfig) -> dict:
+def _baseline_slice(conf: PipelineConfig, variant: str | None = None) -> dict:
     """Only the chosen baseline's own keys (and the seed for vlad's sampling) enter its cache key."""
-    prefix = BASELINE_KEY_PREFIX[conf.run.variant]
+    variant = variant or conf.run.variant
+    prefix = BASELINE_KEY_PREFIX[variant]
     own = {k: v for k, v in conf.baseline.model_dump().items() if k.startswith(prefix)}
-    extra = {"variant": conf.run.variant, "baseline": own}
-    if conf.run.variant == "vlad":
+    extra = {"variant": variant, "baseline": own}
+    if variant == "vlad":
         extra["seed"] = conf.run.seed
     return extra
+
+
+def _training_free_for(modality: str) -> str:
+    """The modality's training-free baseline (scancontext for LiDAR / 2D laser, vlad for panoramas)."""
+    return next(v for v, m in TRAINING_FREE.items() if m == modality)
 
 
 def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_poses: bool) -> list[Node]:
@@ -68,6 +74,11 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
     if conf.expand.enabled:
         nodes.append(_node(calibrate, conf, {"frames": "ingest", "labels": "temporal"}, resumable=True))
     training_free = conf.run.variant in TRAINING_FREE
+    # a second space of candidates: the training-free descriptor, computed once (describe), no epoch changes it
+    second = conf.expand.enabled and not training_free and "training_free" in conf.expand.sources
+    if second:
+        nodes.append(_node(describe, conf, {"frames": "ingest"},
+                           extra=_baseline_slice(conf, _training_free_for(modality))))
     epochs = []
     for e in range(1, (1 if training_free else conf.run.epochs) + 1):
         if training_free:
@@ -80,7 +91,9 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
         model = nodes[-1].id
         epochs.append(model)
         if conf.expand.enabled:
-            nodes.append(_node(expand, conf, {"model": model, "labels": labels}, epoch=e))
+            deps = {"model": model, "labels": labels, **({"free": "describe"} if second else {})}
+            nodes.append(_node(expand, conf, deps, epoch=e,
+                               extra={"space": "training_free" if training_free else "learned"}))
             nodes.append(_node(verify, conf, {"candidates": nodes[-1].id, "frames": "ingest",
                                               "calibration": "calibrate"}, epoch=e, resumable=True))
             nodes.append(_node(merge, conf, {"labels": labels, "verified": nodes[-1].id}, epoch=e))

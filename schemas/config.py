@@ -50,6 +50,10 @@ class IngestConfig(Section):
                                 "and normal_radius there); 0 = from the data: 1 % of the 95th-percentile range")
     normal_radius: float = Field(2.0, gt=0, description="metres; neighbourhood radius of normal estimation")
     normal_max_nn: int = Field(20, ge=3, description="max neighbours of normal estimation")
+    polar_rings: int = Field(24, ge=2, description="polar backbone input: rings (equal range steps from min_range "
+                             "to max_range)")
+    polar_sectors: int = Field(60, ge=4, description="polar backbone input: sectors (a turn by 360 / sectors "
+                               "degrees is a column shift)")
     sc_rings: int = Field(20, ge=2, description="Scan Context rings (yaw estimate before ICP)")
     sc_sectors: int = Field(60, ge=4, description="Scan Context sectors (yaw resolution = 360 / sectors)")
     panorama_height: int = Field(64, ge=8, description="pixels; network input height of panoramas")
@@ -81,8 +85,14 @@ class NetConfig(Section):
     clusters: int = Field(16, ge=2, description="NetVLAD clusters")
     point_widths: list[int] = Field([32, 64, 128], min_length=1, description="PointNet per-point MLP widths")
     image_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="panorama CNN channel widths")
-    yaw_orbit: int = Field(1, ge=1, le=16, description="LiDAR: K > 1 pools the cloud turned by 360/K degree steps "
-                           "as one point set (yaw invariance built in; K = 4 trains about 7x slower); 1 = plain PointNetVLAD")
+    backbone: Literal["polar", "pointnetvlad"] = Field(
+        "polar", description="LiDAR / 2D laser: polar = the panoramas' circular CNN + NetVLAD on a rings x sectors "
+        "polar image of each scan (exactly invariant to a turn by whole sectors); pointnetvlad = PointNetVLAD on "
+        "points (with yaw_orbit)")
+    polar_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="polar backbone CNN channel widths")
+    yaw_orbit: int = Field(1, ge=1, le=16, description="pointnetvlad: K > 1 pools the cloud turned by 360/K degree "
+                           "steps as one point set (yaw invariance built in; K = 4 trains about 7x slower); 1 = plain "
+                           "PointNetVLAD")
 
 
 class TrainConfig(Section):
@@ -104,6 +114,12 @@ class ExpandConfig(Section):
     exact_max_frames: int = Field(50_000, ge=1, description="above this many frames faiss uses an HNSW index")
     chunk_frames: int = Field(4096, ge=1, description="queries per faiss search call (bounds memory)")
     max_candidates_per_frame: int = Field(10, ge=1, description="candidates kept per frame, nearest first")
+    sources: list[Literal["learned", "training_free"]] = Field(
+        ["learned", "training_free"], min_length=1, description="descriptor spaces that propose candidates: learned "
+        "= the epoch's descriptor under tau_i (TF-VPR); training_free = also the top training_free_k neighbours of "
+        "the modality's training-free descriptor (Scan Context for LiDAR / 2D laser, ORB-VLAD for panoramas); "
+        "deduplicated, each verified pair records which proposed it")
+    training_free_k: int = Field(5, ge=1, description="training_free source: neighbours per frame")
 
 
 class VerifyConfig(Section):

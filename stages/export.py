@@ -33,6 +33,7 @@ def build_edges(n: int, descriptors: np.ndarray, sets: dict, decisions: pa.Table
         return pair_distances(descriptors, a, b)
 
     accepted = decisions.filter(decisions.column("accepted"))
+    space = expand.get("space", "learned")  # retrieved edges: the final descriptor's neighbours under tau_i
     v_src = accepted.column("src").to_numpy()
     v_dst = accepted.column("dst").to_numpy()
     decided = (decisions.column("src").to_numpy() * n + decisions.column("dst").to_numpy()).astype(np.int64)
@@ -48,8 +49,10 @@ def build_edges(n: int, descriptors: np.ndarray, sets: dict, decisions: pa.Table
                 "inliers": pa.array(np.where(accepted.column("inliers").to_numpy() < 0, None,
                                              accepted.column("inliers").to_numpy()).tolist(), pa.int32()),
                 "epoch": accepted.column("epoch"), "relative_pose": accepted.column("relative_pose"),
-                "consistent": _verdicts(n, v_src, v_dst, closures)}),
-            ("retrieved", found["src"], found["dst"], {})):
+                "consistent": _verdicts(n, v_src, v_dst, closures),
+                "proposed_by": accepted.column("proposed_by")}),
+            ("retrieved", found["src"], found["dst"], {
+                "proposed_by": pa.array([space] * len(found["src"]), pa.string())})):
         m = len(src)
         columns = {"src": pa.array(src, pa.int64()), "dst": pa.array(dst, pa.int64()),
                    "kind": pa.array([kind] * m, pa.string()),
@@ -121,7 +124,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     closures = None
     if "consistency" in inputs:
         closures = pq.read_table(inputs["consistency"] / "closures.parquet")
-    edges = build_edges(frames.num_rows, descriptors, sets, decisions, conf["expand"], closures)
+    space = "training_free" if (inputs["model"] / SPACE_FILE).is_file() else "learned"  # a baseline's describe
+    edges = build_edges(frames.num_rows, descriptors, sets, decisions, {**conf["expand"], "space": space}, closures)
     poses = np.load(frames_dir / "poses.npy") if (frames_dir / "poses.npy").is_file() else None
     export_dir = out / "export"
     export_dir.mkdir()

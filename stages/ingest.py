@@ -24,6 +24,7 @@ SECTIONS = ("ingest",)
 def _prepare_lidar(raw: np.ndarray, index: int, p: dict) -> dict:
     from stages.io.frames import _xyz, network_input_of_finite, verification_cloud_of_finite
     from stages.geometry.scancontext import scan_context
+    from stages.io.polar import polar_image
 
     # cloud_network_input and cloud_for_verification, sharing the finite points and their ranges
     pts = _xyz(raw)
@@ -32,7 +33,8 @@ def _prepare_lidar(raw: np.ndarray, index: int, p: dict) -> dict:
     xyz, normals = verification_cloud_of_finite(pts, ranges, p["verify_voxel"], p["max_range"], p["normal_radius"],
                                                 p["normal_max_nn"])
     sc = scan_context(raw, p["sc_rings"], p["sc_sectors"], p["max_range"])
-    return {"net": net, "a": xyz.astype(np.float32), "b": normals.astype(np.float32), "sc": sc}
+    polar = polar_image(raw, p["polar_rings"], p["polar_sectors"], p["min_range"], p["max_range"])
+    return {"net": net, "a": xyz.astype(np.float32), "b": normals.astype(np.float32), "sc": sc, "polar": polar}
 
 
 def _prepare_panorama(raw: np.ndarray, index: int, p: dict) -> dict:
@@ -160,7 +162,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     results = env.progress(results, total=len(tasks), desc=f"ingest ({p['chunk_frames']}/task)")
 
     net_path = out / "net_input.npy"
-    net_mm = sc_mm = None  # per-frame tensors go straight to disk: memory stays flat in N
+    net_mm = sc_mm = polar_mm = None  # per-frame tensors go straight to disk: memory stays flat in N
     kept: list[int] = []
     dropped: list[dict] = []
     offsets = [0]
@@ -189,17 +191,21 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                     if sc_mm is None:
                         sc_mm = _open_allocated_memmap(out / "scan_context.npy", (n,) + rec["sc"].shape)
                     sc_mm[len(kept)] = rec["sc"]
+                if "polar" in rec:  # the polar backbone's network input
+                    if polar_mm is None:
+                        polar_mm = _open_allocated_memmap(out / "polar_input.npy", (n,) + rec["polar"].shape)
+                    polar_mm[len(kept)] = rec["polar"]
                 gray_size = rec.get("gray_size", gray_size)
                 kept.append(index)
                 index += 1
     if net_mm is None:
         raise DatasetError("no readable frame", where=spec.root)
     shapes = {}
-    for name, mm in (("net_input.npy", net_mm), ("scan_context.npy", sc_mm)):
+    for name, mm in (("net_input.npy", net_mm), ("scan_context.npy", sc_mm), ("polar_input.npy", polar_mm)):
         if mm is not None:
             mm.flush()
             shapes[name] = mm.shape
-    del net_mm, sc_mm, mm  # unmapped before compacting
+    del net_mm, sc_mm, polar_mm, mm  # unmapped before compacting
     if len(kept) < n:  # frames were dropped: keep only the rows written
         for name, shape in shapes.items():
             _compact_rows(out / name, len(kept), shape)

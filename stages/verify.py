@@ -55,6 +55,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     table = table.append_column("accepted", pa.array(accepted)).append_column("threshold", pa.array(threshold))
     table = table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons.tolist(), pa.string()))
     table = table.append_column("feature_distance", candidates.column("feature_distance"))
+    if "proposed_by" in candidates.column_names:  # which descriptor space proposed the pair (expand)
+        table = table.append_column("proposed_by", candidates.column("proposed_by"))
     pq.write_table(table, out / "verified.parquet")
     counts = reason_counts(table)
     ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)

@@ -108,7 +108,7 @@ def test_every_graphml_attribute_is_documented_with_its_type(tmp_path):
     pose[0, 3] = 1.0
     edges = pa.table({"src": [0], "dst": [1], "kind": ["verified"], "feature_distance": [0.1], "score": [0.9],
                       "rmse": [0.2], "inliers": [40], "epoch": [1], "relative_pose": [pose.reshape(16).tolist()],
-                      "consistent": [True]},
+                      "consistent": [True], "proposed_by": ["both"]},
                      schema=edges_schema())
     path = tmp_path / "g.graphml"
     write_graphml(path, frames, edges)

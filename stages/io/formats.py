@@ -37,6 +37,8 @@ def edges_schema() -> pa.Schema:
         pa.field("relative_pose", pa.list_(pa.float64(), 16)),
         # verified: agrees with the odometry and the other closures (consistency stage); else null
         pa.field("consistent", pa.bool_()),
+        # verified / retrieved: the descriptor space that proposed the pair: learned | training_free | both
+        pa.field("proposed_by", pa.string()),
     ])
 
 
@@ -133,7 +135,7 @@ def write_graphml(path, frames: pa.Table, edges: pa.Table) -> None:
 
     Nodes: id = frame index, attributes source, run and, when known, timestamp, gt_x, gt_y, gt_z,
     gt_yaw (GraphML has no null: unknown values are left out). Edges: kind and, when known,
-    feature_distance, score, rmse, inliers, epoch, consistent and the relative pose as x, y, z, roll, pitch, yaw
+    feature_distance, score, rmse, inliers, epoch, consistent, proposed_by and the relative pose as x, y, z, roll, pitch, yaw
     (ZYX, dst in src's frame). Parallel edges (same pair, several kinds) are kept.
     """
     import networkx as nx
@@ -162,6 +164,7 @@ def write_graphml(path, frames: pa.Table, edges: pa.Table) -> None:
         "inliers": (_column(edges, "inliers"), int),
         "epoch": (_column(edges, "epoch"), int),
         "consistent": (_column(edges, "consistent"), bool),
+        "proposed_by": (_column(edges, "proposed_by"), str),
     }
     for axis, name in enumerate(("x", "y", "z", "roll", "pitch", "yaw")):
         edge_cols[name] = (np.where(has_pose, xyzrpy[:, axis], np.nan), float)
