@@ -206,3 +206,21 @@ def test_carmen_and_generic_layouts_bring_their_odometry(tmp_path, shared_data):
     (root / "odometry.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
     with pytest.raises(Exception, match="1 poses for 3 frames"):
         open_dataset(root)
+
+
+@pytest.mark.parametrize("overrides, planned", [([], True), (["consistency.enabled=false"], False),
+                                                (["run.variant=\"sptm\""], False)])
+def test_the_plan_has_a_consistency_node_before_export_when_closures_are_verified(overrides, planned):
+    from pipeline.config import resolve_config
+    from pipeline.plan import build_plan
+
+    nodes = build_plan(resolve_config(overrides=overrides), [], "lidar", has_poses=False)
+    ids = [node.id for node in nodes]
+    export_node = nodes[ids.index("export")]
+    assert ("consistency" in ids) == planned
+    assert ("consistency" in export_node.deps) == planned
+    if planned:
+        node = nodes[ids.index("consistency")]
+        last_merge = [i for i in ids if i.startswith("merge@")][-1]
+        assert node.deps == {"frames": "ingest", "calibration": "calibrate", "labels": last_merge}
+        assert ids.index("consistency") < ids.index("export")
