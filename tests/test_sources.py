@@ -10,13 +10,15 @@ from stages.retrieval.neighbours import top_k_pairs, union_pairs
 def test_top_k_pairs_skip_the_temporal_zone_and_decided_pairs():
     n = 40
     rng = np.random.default_rng(0)
-    descriptors = rng.normal(size=(n, 8)).astype(np.float32)
+    descriptors = np.cumsum(rng.normal(size=(n, 8)), axis=0).astype(np.float32)  # a drive: nearest = temporal
     descriptors[30] = descriptors[3] + 1e-3  # a revisit: frame 30 looks like frame 3
     nonneg = window_csr(np.zeros(n, dtype=np.int64), 4)
     src, dst = top_k_pairs(descriptors, nonneg, k=3)
     assert np.all(src < dst) and len(np.unique(src * n + dst)) == len(src)
     assert np.all(dst - src > 4)  # nothing inside the temporal zone
     assert (3, 30) in set(zip(src.tolist(), dst.tolist()))
+    per_frame = np.bincount(np.concatenate([src, dst]), minlength=n)
+    assert per_frame.min() >= 3  # k per frame outside the zone, although the nearest ones are inside it
     src2, dst2 = top_k_pairs(descriptors, nonneg, k=3, exclude_codes=np.array([3 * n + 30]))
     assert (3, 30) not in set(zip(src2.tolist(), dst2.tolist()))
     # a known positive (merged into the non-negatives) is not a candidate either

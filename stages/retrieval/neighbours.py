@@ -164,16 +164,21 @@ PROPOSED_BY = ("learned", "training_free", "both")
 
 def top_k_pairs(descriptors, not_negative: CSR, k: int, exclude_codes: np.ndarray | None = None,
                 exact_max_frames: int = 50_000, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
-    """The k nearest neighbours of every frame (no threshold) as undirected pairs src < dst, unique, outside
-    the temporal zone and the known positives, and not in `exclude_codes` (src * N + dst, already decided)."""
+    """The k nearest neighbours of every frame outside the temporal zone and the known positives (no
+    threshold), as undirected pairs src < dst, unique, and not in `exclude_codes` (src * N + dst, decided)."""
     n = len(descriptors)
-    idx, dist = knn(descriptors, k, exact_max_frames, chunk)
+    # a frame's nearest neighbours are mostly its temporal ones: search past the widest exclusion row, then
+    # keep the first k outside it
+    zone = int(np.diff(not_negative[0]).max()) if n else 0
+    idx, dist = knn(descriptors, min(k + zone, max(n - 1, 1)), exact_max_frames, chunk)
     rows = np.repeat(np.arange(n, dtype=np.int64), idx.shape[1])
     cols = idx.ravel()
     keep = (cols >= 0) & np.isfinite(dist.ravel())
+    keep[keep] = ~csr_contains(not_negative, rows[keep], cols[keep])
+    rank = np.cumsum(keep.reshape(n, -1), axis=1).ravel()  # 1-based rank among the kept of each row
+    keep &= rank <= k
     rows, cols = rows[keep], cols[keep]
-    keep = ~csr_contains(not_negative, rows, cols)
-    src, dst = np.minimum(rows[keep], cols[keep]), np.maximum(rows[keep], cols[keep])
+    src, dst = np.minimum(rows, cols), np.maximum(rows, cols)
     code = np.unique(src * n + dst)
     if exclude_codes is not None and len(exclude_codes):
         code = code[~np.isin(code, exclude_codes)]
