@@ -307,16 +307,25 @@ def _corr_chunk(args) -> list[dict]:
     return out
 
 
-def check_correlative(points, poses, pairs, workers: int, null: str = "far", false_accept_rate: float = 0.01,
-                      link_min: float | None = None, radius: float = 10.0, max_frames: int = 12, null_pairs: int = 600,
+def check_correlative(points, poses, pairs, workers: int, null: str | None = None,
+                      false_accept_rate: float | None = None, link_min: float | None = None,
+                      radius: float | None = None, max_frames: int | None = None, null_pairs: int | None = None,
                       score_key: str = "likelihood", query: str = "submap", params: dict | None = None,
                       symmetric: bool = False) -> dict:
-    """The pipeline's defaults (verify.submap_radius 10, submap_max_frames 12, search_window 2.5, null from
-    paircheck2d.null_pairs with 600 pairs, false_accept_rate 0.01). null: far / mirror = verify.null;
-    mirror-bench = the bench pairs themselves with the query mirrored."""
+    """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
+    null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
+    verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
+    from schemas.config import VerifyConfig
     from stages.geometry.paircheck2d import LINK_MIN_SCORE, NULL_NEAR_WINDOW, NULL_SEED, null_pairs as make_null
 
+    defaults = VerifyConfig()
     link_min = LINK_MIN_SCORE if link_min is None else link_min
+    null = defaults.null if null is None else null
+    false_accept_rate = defaults.false_accept_rate if false_accept_rate is None else false_accept_rate
+    null_pairs = defaults.null_pairs if null_pairs is None else null_pairs
+    radius = defaults.submap_radius if radius is None else radius
+    max_frames = defaults.submap_max_frames if max_frames is None else max_frames
+    params = {"window": defaults.search_window, **(params or {})}
     t0 = time.perf_counter()
     state = _corr_prepare(points, link_min, radius, max_frames, params)
     state["query"] = query
@@ -399,7 +408,9 @@ def main(argv=None) -> None:
     parser.add_argument("--checks", default="icp,correlative")
     parser.add_argument("--logs", default=",".join(LOGS))
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--null", default="far", help="correlative: empirical null (far | mirror | mirror-bench)")
+    parser.add_argument("--null", default=None, help="correlative: empirical null (mirror | far | mirror-bench; "
+                        "default verify.null)")
+    parser.add_argument("--far", type=float, default=None, help="correlative: false_accept_rate (default verify's)")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
     args = parser.parse_args(argv)
     if not DATA.is_dir():
@@ -412,7 +423,7 @@ def main(argv=None) -> None:
     for log in args.logs.split(","):
         points, poses = parse_log(DATA / f"{log}-corrected.log.gz")
         for name in args.checks.split(","):
-            kwargs = {"null": args.null} if name == "correlative" else {}
+            kwargs = {"null": args.null, "false_accept_rate": args.far} if name == "correlative" else {}
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag
             rows = [r for r in rows if not (r["log"] == log and r["check"] == row["check"])] + [row]
