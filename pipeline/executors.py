@@ -5,11 +5,16 @@ Worker processes run one thread each (no oversubscription of the cores)."""
 from __future__ import annotations
 
 import logging
+import warnings
 from typing import Any, Callable, Iterable, Iterator
 
 from schemas.errors import PipelineError
 
 log = logging.getLogger("tfvpr")
+# A task that fails (a corrupt frame) stops the map; joblib then warns that it cancelled the other tasks,
+# which is what we want and would add lines after the one-line error the user gets.
+warnings.filterwarnings("ignore", message=r".*tasks which were still being processed by the workers have been cancelled",
+                        category=UserWarning)
 
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 

@@ -36,6 +36,7 @@ def _image_size(data: bytes) -> tuple[int, int] | None:
 def read_image(path: Path) -> np.ndarray:
     import cv2
 
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # a failed decode is reported below, once
     size = path.stat().st_size
     if size > MAX_IMAGE_BYTES:
         raise DatasetError(f"image file of {size} bytes is over the limit", where=path)
