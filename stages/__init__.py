@@ -8,6 +8,7 @@
     expand     faiss neighbours in descriptor space under tau_i: the candidate pairs
     verify     geometric check of each candidate pair
     merge      verified pairs join the positives and leave the negatives
+    consistency  a robust pose graph of odometry + verified loop closures; flags the ones that disagree
     export     the topology graph and SLAM-ready files
     evaluate   metrics and report against ground-truth poses, when there are any
 
