@@ -213,12 +213,14 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     xy = poses[:, :2]
     true = [(i, j) for i in range(half) for j in range(half + 10, n) if np.hypot(*(xy[i] - xy[j])) < 0.6][::3]
     false = [(i, j) for i in range(0, half, 2) for j in range(half + 10, n, 5) if np.hypot(*(xy[i] - xy[j])) > 6]
-    pairs = np.array(true + false)
+    pairs = np.array(true + false + [(20, 23)])  # the last: near in time, the submaps share scans
     pq.write_table(pa.table({"src": pairs[:, 0], "dst": pairs[:, 1],
                              "feature_distance": np.zeros(len(pairs), np.float32)}), tmp_path / "candidates.parquet")
     out = verify.main(conf, {"frames": frames, "candidates": tmp_path, "calibration": cal}, ver, _env())
     table = pq.read_table(ver / "verified.parquet").to_pandas()
     accepted = table.accepted.values
+    assert not table.ok.values[-1] and table.reason.values[-1].startswith("submaps share scans")
+    pairs, table, accepted = pairs[:-1], table.iloc[:-1], accepted[:-1]
     is_true = np.arange(len(pairs)) < len(true)
     assert out["matcher"] == "correlative" and len(true) >= 5 and len(false) >= 20
     rel = np.stack(table.relative_pose.values).reshape(-1, 4, 4)

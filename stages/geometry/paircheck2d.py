@@ -27,6 +27,7 @@ REASON_SETTINGS = {  # what a user can change when many frames fail for this rea
     "too few points": "ingest.planar_voxel (smaller) or verify.min_points",
     "weak registration": "verify.search_window (consecutive scans farther apart than the window?)",
     "did not converge": "verify.icp_iterations",
+    "submaps share scans": "verify.submap_max_frames (smaller), or leave near-in-time pairs to the temporal labels",
     "no correspondences within max_correspondence": "verify.max_correspondence or ingest.verify_voxel",
 }
 
@@ -52,6 +53,7 @@ class PlanarStore:
         self.offsets = np.load(frames_dir / "verify_offsets.npy")
         self.xyz = np.memmap(frames_dir / "verify_xyz.f32", dtype=np.float32, mode="r").reshape(-1, 3)
         self.params = match_params(self.meta, verify_cfg)
+        self.max_frames = int(verify_cfg.get("submap_max_frames", 0))
         self.kind, self.mirror = "scan", False
         self.sub_offsets = self.sub_xy = None
         if calibration_dir is not None and (calibration_dir / "submap_offsets.npy").is_file():
@@ -77,9 +79,11 @@ class PlanarStore:
 
     def tasks(self, pairs: np.ndarray, shard_pairs: int, params: dict) -> list[dict]:
         out = []
+        # two submaps built from common scans match whatever the pose: such pairs are not checked (verify)
+        min_gap = 2 * self.max_frames + 1 if self.kind == "submap" and not self.mirror else 0
         for start in range(0, len(pairs), shard_pairs):
             shard = pairs[start:start + shard_pairs]
-            out.append({"modality": "planar", "pairs": shard, "mirror": self.mirror,
+            out.append({"modality": "planar", "pairs": shard, "mirror": self.mirror, "min_gap": min_gap,
                         "frames": {int(i): self.frame(int(i)) for i in np.unique(shard)},
                         "match": self.params.__dict__})
         return out
@@ -96,22 +100,30 @@ def check_planar_shard(task: dict) -> pa.Table:
     frames, fields, queries = task["frames"], {}, {}
     rows = {name: [] for name in CHECK_SCHEMA.names}
     for a, b in np.asarray(task["pairs"]).tolist():
+        if abs(b - a) < task.get("min_gap", 0):
+            res = {"ok": False, "reason": f"submaps share scans (|i - j| < {task['min_gap']})", "score": 0.0,
+                   "likelihood": 0.0, "pose": np.eye(3), "yaw": 0.0}
+            _append(rows, a, b, res)
+            continue
         if a not in fields:
             fields[a] = co.likelihood_field(frames[a], p)
         if b not in queries:
             pts = co.mirrored(frames[b]) if task["mirror"] else frames[b]
             queries[b] = co.prepare_query(pts, p)
-        res = co.match(queries[b], fields[a], p)
-        rows["src"].append(a)
-        rows["dst"].append(b)
-        rows["ok"].append(bool(res["ok"]))
-        rows["reason"].append(res["reason"])
-        rows["score"].append(float(res["likelihood"]))  # separated true / false CARMEN pairs a little better
-        rows["inliers"].append(int(round(1000 * res["score"])))  # share within inlier_distance, per mille
-        rows["rmse"].append(float("nan"))
-        rows["yaw"].append(float(res["yaw"]))
-        rows["relative_pose"].append(co.to_4x4(res["pose"]).reshape(16).tolist())
+        _append(rows, a, b, co.match(queries[b], fields[a], p))
     return pa.table(rows, schema=CHECK_SCHEMA)
+
+
+def _append(rows: dict, a: int, b: int, res: dict) -> None:
+    rows["src"].append(a)
+    rows["dst"].append(b)
+    rows["ok"].append(bool(res["ok"]))
+    rows["reason"].append(res["reason"])
+    rows["score"].append(float(res["likelihood"]))  # separated true / false CARMEN pairs a little better
+    rows["inliers"].append(int(round(1000 * res["score"])))  # share within inlier_distance, per mille
+    rows["rmse"].append(float("nan"))
+    rows["yaw"].append(float(res["yaw"]))
+    rows["relative_pose"].append(co.to_4x4(res["pose"]).reshape(16).tolist())
 
 
 def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str = "mirror") -> np.ndarray:
