@@ -185,7 +185,8 @@ def _run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[
         try:
             done = Runner(run_dir, nodes, make_env).run(force)
             if spec.poses is None:  # said after the run, so an error stays the only line
-                log.warning("evaluate skipped: the dataset has no ground-truth poses (report/ needs them)")
+                log.warning("evaluate skipped: the dataset has no ground-truth poses (report/report.html shows the run "
+                            "without metrics)")
             return done
         finally:
             executors.close()

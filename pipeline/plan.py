@@ -1,7 +1,7 @@
 """The stage graph of one run: which nodes exist, their config slices and upstream artifacts.
 
 ingest -> temporal -> [calibrate] -> per epoch: train -> (expand -> verify -> merge) -> [consistency] -> export
--> evaluate
+-> [evaluate] -> report (every run; evaluate only with ground-truth poses)
 
 A training-free baseline (scancontext, vlad) has one describe node in place of the epochs: its descriptors
 do not change with the labels, so one expand -> verify -> merge pass is all there is to do.
@@ -19,7 +19,8 @@ from pipeline.config import config_slice
 from schemas.errors import ConfigError, DatasetError
 from pipeline.runner import Node
 from schemas.config import BASELINE_KEY_PREFIX, TRAINING_FREE, PipelineConfig
-from stages import calibrate, consistency, describe, evaluate, expand, export, ingest, merge, temporal, train, verify
+from stages import (calibrate, consistency, describe, evaluate, expand, export, ingest, merge, report, temporal, train,
+                    verify)
 
 
 # keys that change how work is split, never its result: kept out of cache keys
@@ -105,7 +106,13 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
     nodes.append(_node(export, conf, export_deps, publish={"export": "export", "model": "model"}))
     if has_poses:
         deps = {"frames": "ingest", "export": "export", **{f"epoch{i + 1}": m for i, m in enumerate(epochs)}}
-        nodes.append(_node(evaluate, conf, deps, extra={"variant": conf.run.variant}, publish={"": "report"}))
+        nodes.append(_node(evaluate, conf, deps, extra={"variant": conf.run.variant}))
+    # every run gets a report; it reads each node's manifest (seconds, summary), so it depends on all of them
+    deps = {"frames": "ingest", "export": "export", "labels": labels,
+            **{role: dep for role, dep in (("calibration", "calibrate"), ("consistency", "consistency"),
+                                           ("evaluate", "evaluate")) if any(nd.id == dep for nd in nodes)},
+            **{f"{report.STAGE_ROLE}{nd.id}": nd.id for nd in nodes}}
+    nodes.append(_node(report, conf, deps, extra={"variant": conf.run.variant}, publish={"": "report"}))
     return nodes
 
 

@@ -10,7 +10,8 @@
     merge      verified pairs join the positives and leave the negatives
     consistency  a robust pose graph of odometry + verified loop closures; flags the ones that disagree
     export     the topology graph and SLAM-ready files
-    evaluate   metrics and report against ground-truth poses, when there are any
+    evaluate   metrics and figures against ground-truth poses, when there are any
+    report     report.html for every run: closures, edges, scores, stage times, problems (+ evaluate's)
 
 Each has `main(conf, inputs, out, env) -> dict`, a `VERSION` and the config `SECTIONS` it reads; the
 runner (pipeline/) alone decides what runs. The algorithms they use live in sub-packages by concern:

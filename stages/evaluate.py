@@ -1,5 +1,6 @@
 """Evaluate (only when ground-truth poses exist; they never feed training except in `supervised`):
-Recall@1/5/10, heading diversity, edge precision and revisit coverage per epoch and final, plus the report."""
+Recall@1/5/10, heading diversity, edge precision and revisit coverage per epoch and final, and their
+figures; the report stage puts them into report.html."""
 from __future__ import annotations
 
 import json
@@ -9,7 +10,8 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-VERSION = 2  # 2: precision of the closures the consistency stage kept, ATE of its trajectories
+VERSION = 3  # 2: precision of the closures the consistency stage kept, ATE of its trajectories; 3: figures only
+# (the report stage writes the page), whole-number epoch ticks
 SECTIONS = ("evaluate",)
 KS = (1, 5, 10)
 
@@ -92,7 +94,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     images = []
     images.append(out / "metrics_vs_epoch.png")
     report.plot_metric_curves(images[-1], {f"{env.variant} {k}": v for k, v in per_epoch.items()},
-                              "metrics vs epoch")
+                              "metrics vs epoch", epochs=epochs)
     images.append(out / "trajectory_recall10.png")
     report.plot_trajectory_values(images[-1], positions, final["recall"]["per_frame_recall@10"],
                                   "per-frame Recall@10")
@@ -105,13 +107,6 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     if cfg["report_examples"] > 0 and _query_examples(out / "query_examples.png", env, final["retrieved"], gt,
                                                       cfg["report_examples"]):
         images.append(out / "query_examples.png")
-    tables = [("per epoch", epoch_rows),
-              ("edges", [{"kind": k, **v} for k, v in edge_stats.items()]),
-              ("revisit coverage", [{"edges": k, **v} for k, v in coverage.items()])]
-    if trajectory:
-        tables.append(("trajectory ATE (m, rigid alignment)", [trajectory]))
-    report.write_html_report(out / "report.html", f"tfvpr-pipeline report: {env.dataset.name} ({env.variant})",
-                             metrics["final"], images, tables)
     return metrics["final"]
 
 

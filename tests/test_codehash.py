@@ -85,8 +85,8 @@ def test_an_edited_helper_module_reruns_exactly_the_stages_that_use_it(small_lid
     first = run()
     assert first[0] == "ingest" and "evaluate" in first
     assert run() == []  # nothing changed: everything reused
-    edit("stages/evaluation/metrics.py")  # used by evaluate alone
-    assert run() == ["evaluate"]
+    edit("stages/evaluation/metrics.py")  # used by evaluate alone (the report reads evaluate's output)
+    assert run() == ["evaluate", "report"]
     edit("stages/geometry/icp.py")  # the LiDAR pair check: calibrate and verify, then what reads their output
     upstream = ("ingest", "temporal", "train@1", "expand@1")  # read nothing calibrate or verify write
     assert run() == [node for node in first if node not in upstream]

@@ -271,12 +271,12 @@ def run_without_poses(sim_lidar, tmp_path_factory):
     return run_dir, result
 
 
-def test_a_dataset_without_poses_runs_and_skips_evaluation(run_without_poses):
+def test_a_dataset_without_poses_runs_skips_evaluation_and_still_reports(run_without_poses):
     run_dir, result = run_without_poses
     assert result.returncode == 0, result.stderr
     assert "evaluate skipped" in result.stderr and "no ground-truth poses" in result.stderr
-    assert not (run_dir / "report").exists()
-    assert "report:" not in result.stdout
+    assert (run_dir / "report" / "report.html").is_file() and not (run_dir / "report" / "metrics.json").exists()
+    assert "report:" in result.stdout
     frames = pq.read_table(run_dir / "export" / "frames.parquet")
     assert frames.num_rows == 40 and frames.column("gt_x").null_count == 40
     assert not (run_dir / "export" / "trajectory.npy").exists()

@@ -72,7 +72,7 @@ def test_changed_parameter_reruns_only_downstream(lidar_run, sim_lidar, tmp_path
     result = cli("run", sim_lidar, "--out", lidar_run, *args, "--set", "evaluate.radius=4.0")
     assert result.returncode == 0, result.stderr
     ran = [l.split()[0] for l in result.stderr.splitlines() if "ran in" in l]
-    assert ran == ["evaluate"], result.stderr
+    assert ran == ["evaluate", "report"], result.stderr  # the report shows evaluate's metrics
     status = cli("status", lidar_run)
     rows = {line.split()[0]: line.split()[1] for line in status.stdout.strip().splitlines()}
     assert rows["evaluate"] == "done" and set(rows.values()) == {"done"}, status.stdout

@@ -115,3 +115,120 @@ def test_html_report_embeds_images_and_tables(tmp_path):
     assert "src=\"http" not in text and "src='http" not in text  # self-contained
     with pytest.raises(PipelineError, match="missing.png"):
         write_html_report(tmp_path / "r2.html", "t", {}, [tmp_path / "missing.png"], [])
+
+
+# --------------------------------------------------------------------------- report.html in a real browser
+def chromium_binary():
+    import shutil
+
+    return next((shutil.which(name) for name in ("chromium", "chromium-browser", "google-chrome")
+                 if shutil.which(name)), None)
+
+
+IMAGE_PROBE = ("<script>window.addEventListener('load', () => {"
+               "const r = [...document.images].map(i => [i.complete, i.naturalWidth, i.naturalHeight]);"
+               "const p = document.createElement('pre'); p.id = 'imgcheck'; p.textContent = JSON.stringify(r);"
+               "document.body.appendChild(p);});</script>")
+
+
+def images_in_browser(html_path, tmp_path):
+    """[(complete, naturalWidth, naturalHeight)] of every <img>, as headless Chromium decoded them."""
+    import json
+    import subprocess
+
+    binary = chromium_binary()
+    if binary is None:
+        pytest.skip("no chromium binary on PATH (scripts/bootstrap.sh installs Debian's chromium as root)")
+    probe = tmp_path / "probe.html"
+    probe.write_text(html_path.read_text(encoding="utf-8").replace("</body>", IMAGE_PROBE + "</body>"),
+                     encoding="utf-8")
+    result = subprocess.run([binary, "--headless", "--no-sandbox", "--disable-gpu", "--user-data-dir="
+                             + str(tmp_path / "profile"), "--virtual-time-budget=10000", "--dump-dom",
+                             probe.as_uri()], capture_output=True, text=True, timeout=120)
+    found = re.search(r"<pre id=\"imgcheck\">(.*?)</pre>", result.stdout, re.S)
+    assert found, f"chromium printed no image check (rc {result.returncode}): {result.stderr[-800:]}"
+    return json.loads(found.group(1))
+
+
+def assert_report_renders(run_dir, tmp_path, min_images):
+    page = run_dir / "report" / "report.html"
+    text = page.read_text(encoding="utf-8")
+    assert "src='http" not in text and "src=\"http" not in text  # self-contained: every picture inline
+    embedded = re.findall(r"data:image/png;base64,([A-Za-z0-9+/=]+)", text)
+    assert len(embedded) >= min_images
+    images = images_in_browser(page, tmp_path)
+    assert len(images) == len(embedded)
+    broken = [i for i, (complete, w, h) in enumerate(images) if not (complete and w > 100 and h > 50)]
+    assert not broken, f"images {broken} did not decode in chromium: {images}"
+    return text
+
+
+def test_report_of_a_run_with_ground_truth_renders_in_chromium(small_lidar_run, tmp_path):
+    text = assert_report_renders(small_lidar_run, tmp_path, min_images=9)
+    for heading in ("Overview", "Edges, frame x frame", "Verification scores", "stage times",
+                    "Closures: the best and worst", "Dropped and unverifiable frames", "Against ground truth"):
+        assert heading in text, heading
+    assert "ate odometry [m]" in text and "ate optimized [m]" in text
+    assert (small_lidar_run / "report" / "metrics.json").is_file()
+
+
+def test_broken_image_is_caught_by_the_browser_check(small_lidar_run, tmp_path):
+    page = tmp_path / "report.html"
+    text = (small_lidar_run / "report" / "report.html").read_text(encoding="utf-8")
+    page.write_text(text.replace("data:image/png;base64,iVBOR", "data:image/png;base64,AAAAA", 1), encoding="utf-8")
+    images = images_in_browser(page, tmp_path)
+    assert sum(1 for complete, w, h in images if w == 0) == 1
+
+
+def test_metric_curves_have_whole_number_epoch_ticks(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    seen = {}
+    original = plt.Figure.savefig
+
+    def capture(fig, *args, **kwargs):
+        seen["ticks"] = [t for t in fig.axes[0].get_xticks() if 1 <= t <= 2]
+        return original(fig, *args, **kwargs)
+
+    plt.Figure.savefig = capture
+    try:
+        plot_metric_curves(tmp_path / "c.png", {"recall@1": [0.2, 0.4]}, "two epochs", epochs=[1, 2])
+    finally:
+        plt.Figure.savefig = original
+    assert seen["ticks"] and all(float(t).is_integer() for t in seen["ticks"]), seen
+
+
+@pytest.fixture(scope="module")
+def run_without_ground_truth(sim_lidar, tmp_path_factory):
+    """The simulated scans without poses.txt, the default variant (calibrate, verify, consistency), 2 epochs."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    dataset = tmp_path_factory.mktemp("nogt") / "nogt"
+    (dataset / "scans").mkdir(parents=True)
+    for scan in sorted((sim_lidar / "scans").iterdir()):
+        (dataset / "scans" / scan.name).symlink_to(scan)
+    run_dir = tmp_path_factory.mktemp("nogt-run") / "run"
+    result = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(dataset), "--out", str(run_dir),
+                             "--epochs", "2", "--set", "ingest.lidar_points=256", "--set",
+                             "train.queries_per_batch=8", "--set", "run.torch_threads=1"],
+                            capture_output=True, text=True, cwd=root, timeout=900,
+                            env=dict(os.environ, PYTHONPATH=str(root)))
+    assert result.returncode == 0, result.stderr
+    return run_dir, result
+
+
+def test_a_run_without_ground_truth_gets_a_report(run_without_ground_truth, tmp_path):
+    run_dir, result = run_without_ground_truth
+    assert "evaluate skipped" in result.stderr and "report/report.html" in result.stderr
+    assert "report:" in result.stdout
+    text = assert_report_renders(run_dir, tmp_path, min_images=6)  # closures drawn: verification accepted some
+    assert "Against ground truth" not in text and not (run_dir / "report" / "metrics.json").exists()
+    assert "Closures: the best and worst" in text and "stage times" in text
+    assert "ingest" in text and "verify@1" in text  # stage times name the nodes

@@ -100,13 +100,18 @@ def plot_edges(path_png, positions, pairs, correct, title: str) -> Path:
     return _save(fig, path_png)
 
 
-def plot_metric_curves(path_png, per_epoch: dict[str, list[float]], title: str) -> Path:
-    """One line per metric, value against epoch (0, 1, ...)."""
+def plot_metric_curves(path_png, per_epoch: dict[str, list[float]], title: str,
+                       epochs: list[int] | None = None) -> Path:
+    """One line per metric, value against epoch (1, 2, ... unless given), whole-number epoch ticks."""
     plt = _pyplot()
+    from matplotlib.ticker import MaxNLocator
+
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for name, series in per_epoch.items():
         series = np.asarray(series, dtype=np.float64)
-        ax.plot(np.arange(len(series)), series, marker="o", label=name)
+        xs = np.arange(1, len(series) + 1) if epochs is None else np.asarray(epochs[:len(series)])
+        ax.plot(xs, series, marker="o", label=name)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel("value")
     ax.set_title(title)
@@ -238,6 +243,36 @@ def write_html_report(path_html, title: str, metrics: dict, images: list[Path],
                      f"<figcaption>{html.escape(image.stem)}</figcaption></figure>\n")
     for table_title, rows in tables:
         parts.append(_html_table(table_title, rows))
+    parts.append("</body></html>\n")
+    text = "".join(parts)
+    path = Path(path_html)
+    atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+    return path
+
+
+def embed_png(image: Path) -> str:
+    """An <img> with the PNG inline (base64 data URI), so the page needs no other file."""
+    image = Path(image)
+    try:
+        data = base64.b64encode(image.read_bytes()).decode("ascii")
+    except OSError as exc:
+        raise PipelineError(f"cannot read report image ({exc.strerror or exc})", where=image) from exc
+    return f"<img alt='{html.escape(image.name)}' src='data:image/png;base64,{data}'>"
+
+
+def write_sections_report(path_html, title: str, sections: list[dict]) -> Path:
+    """One self-contained HTML page of sections: dicts with heading, and optional notes (paragraphs),
+    images ((path, caption) pairs, embedded as base64 PNG) and tables ((title, rows) as in write_html_report)."""
+    parts = [f"<!DOCTYPE html>\n<html><head><meta charset='utf-8'><title>{html.escape(title)}"
+             f"</title><style>{_STYLE}</style></head><body>\n<h1>{html.escape(title)}</h1>\n"]
+    for section in sections:
+        parts.append(f"<section><h2>{html.escape(section['heading'])}</h2>\n")
+        parts.extend(f"<p>{html.escape(note)}</p>\n" for note in section.get("notes", ()))
+        for image, caption in section.get("images", ()):
+            parts.append(f"<figure>{embed_png(image)}<figcaption>{html.escape(caption)}</figcaption></figure>\n")
+        for table_title, rows in section.get("tables", ()):
+            parts.append(_html_table(table_title, rows).replace("<h2>", "<h3>").replace("</h2>", "</h3>"))
+        parts.append("</section>\n")
     parts.append("</body></html>\n")
     text = "".join(parts)
     path = Path(path_html)
