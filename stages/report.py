@@ -82,7 +82,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             out / "trajectory_closures.png", positions, kept, rejected, unchecked,
             f"{trajectory_name}: verified closures"), "trajectory with the verified closures: green consistent, "
                                                      "red rejected by the consistency stage, blue not checked"))
-    sections.append({"heading": "Overview", "tables": [("run", [overview])], "images": images})
+    sections.append({"heading": "Overview", "images": images,
+                     "tables": [("run", [{"": k, "value": v} for k, v in overview.items()])]})
 
     matrix = {"temporal": _pairs(edges.filter(pc.equal(kind, "temporal"))), "verified": kept if len(
         unchecked) == 0 else np.concatenate([kept, unchecked]), "consistency rejected": rejected}

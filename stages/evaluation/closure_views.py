@@ -38,10 +38,13 @@ def plot_cloud_overlays(path_png, items: list[dict], title: str) -> object:
         a, b = aligned_pair(item["cloud_a"], item["cloud_b"], item["relative_pose"])
         a, b = _thin(a, 0), _thin(b, 1)
         ax.axis("on")
-        ax.scatter(a[:, 0], a[:, 1], s=0.4, c="tab:blue", linewidths=0)
-        ax.scatter(b[:, 0], b[:, 1], s=0.4, c="tab:orange", linewidths=0)
+        ax.scatter(a[:, 0], a[:, 1], s=1.2, c="tab:blue", linewidths=0)
+        ax.scatter(b[:, 0], b[:, 1], s=0.5, c="tab:orange", linewidths=0, alpha=0.8)
         ax.plot([0], [0], marker="o", color="k", ms=3)
-        ax.set_aspect("equal", adjustable="datalim")
+        reach = float(np.percentile(np.linalg.norm(a[:, :2], axis=1), 90)) if len(a) else 1.0
+        ax.set_xlim(-reach, reach)  # the near structure, where a misalignment shows
+        ax.set_ylim(-reach, reach)
+        ax.set_aspect("equal")
         ax.set_xticks([])
         ax.set_yticks([])
         colour = "tab:green" if item.get("good", True) else "tab:red"

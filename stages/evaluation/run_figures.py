@@ -119,9 +119,10 @@ def plot_edges_per_epoch(path_png, epochs: list[int], series: dict[str, list[int
     fig, ax = plt.subplots(figsize=(7, 4))
     if epochs:
         width = 0.8 / max(len(series), 1)
+        colours = {"candidates": "tab:blue", "accepted": "tab:green", "rejected": "tab:orange"}
         for k, (name, values) in enumerate(series.items()):
             xs = np.asarray(epochs, dtype=np.float64) - 0.4 + width * (k + 0.5)
-            ax.bar(xs, values, width=width, label=name)
+            ax.bar(xs, values, width=width, label=name, color=colours.get(name))
         ax.set_yscale("symlog", linthresh=10)
         ax.legend(loc="best", fontsize=8)
         ax.set_xticks(epochs)
