@@ -88,7 +88,7 @@ def test_an_edited_helper_module_reruns_exactly_the_stages_that_use_it(small_lid
     edit("stages/evaluation/metrics.py")  # used by evaluate alone (the report reads evaluate's output)
     assert run() == ["evaluate", "report"]
     edit("stages/geometry/icp.py")  # the LiDAR pair check: calibrate and verify, then what reads their output
-    upstream = ("ingest", "temporal", "train@1", "expand@1")  # read nothing calibrate or verify write
+    upstream = ("ingest", "temporal", "describe", "train@1", "expand@1")  # read nothing calibrate or verify write
     assert run() == [node for node in first if node not in upstream]
     assert {"calibrate", "verify@1", "merge@1", "export", "evaluate"} <= set(first)
     edit("stages/sim/render.py")  # no stage imports the simulator
