@@ -54,6 +54,11 @@ def main() -> None:
                 [[r["variant"], r["recall@1"], r["recall@5"], r["recall@10"], r["hd_mean"], r["hd_mean_diverse_gt"],
                   r["verified_precision"], r["verified_edges"], r["revisit_coverage"], r["seconds"], run_on(r)]
                  for r in rows]))
+    if (lat := load("lateral")):
+        names = [k for k in lat["rows"][0] if k != "offset_m"]
+        parts.append(f"### Lateral-offset sensitivity, opposite heading ({lat['references']} places of the reverse "
+                     f"route, `python bench/bench_lateral.py`)\n" + machine_line(lat) + "\n\n"
+                     + table(["offset m", *names], [[r["offset_m"], *[r[k] for k in names]] for r in lat["rows"]]))
     if (s := load("scaling")):
         parts.append("### Speed and scale (simulated LiDAR, default tfvpr)\n" + machine_line(s) + "\n\n" + table(
             ["N", "total s", "peak RSS MB", "ingest", "calibrate", "train", "expand", "verify", "export",
