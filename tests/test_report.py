@@ -232,3 +232,21 @@ def test_a_run_without_ground_truth_gets_a_report(run_without_ground_truth, tmp_
     assert "Against ground truth" not in text and not (run_dir / "report" / "metrics.json").exists()
     assert "Closures: the best and worst" in text and "stage times" in text
     assert "ingest" in text and "verify@1" in text  # stage times name the nodes
+
+
+def test_a_panorama_run_draws_matched_keypoints(sim_panorama, tmp_path_factory, tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    run_dir = tmp_path_factory.mktemp("pano-run") / "run"
+    result = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(sim_panorama), "--out", str(run_dir),
+                             "--epochs", "2", "--set", "train.queries_per_batch=8", "--set", "run.torch_threads=1",
+                             "--quiet"], capture_output=True, text=True, cwd=root, timeout=900,
+                            env=dict(os.environ, PYTHONPATH=str(root)))
+    assert result.returncode == 0, result.stderr
+    text = assert_report_renders(run_dir, tmp_path, min_images=9)
+    assert "matched ORB keypoints" in text and "(top)" not in text  # the figure, not an empty note
+    assert (run_dir / "report" / "closures.png").stat().st_size > 20_000

@@ -10,6 +10,7 @@ import numpy as np
 from stages.evaluation.report import _pyplot, _save
 
 MAX_POINTS = 4000  # per cloud and panel: enough to see walls line up, cheap to draw
+MAX_LINES = 80  # keypoint matches drawn per panorama pair
 
 
 def _thin(points: np.ndarray, seed: int) -> np.ndarray:
@@ -54,8 +55,8 @@ def plot_cloud_overlays(path_png, items: list[dict], title: str) -> object:
         ax.set_title(f"{item['a']} - {item['b']}: {item['label']}", fontsize=8, color=colour)
     if not items:
         axes[0, 0].text(0.5, 0.5, "no verified closures", ha="center", va="center")
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.25 / fig.get_figheight()))
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
     return _save(fig, path_png)
 
 
@@ -79,18 +80,27 @@ def plot_keypoint_matches(path_png, items: list[dict], title: str) -> object:
             idx = np.linspace(0, bottom.shape[1] - 1, top.shape[1]).astype(int)
             bottom = bottom[:, idx]
         ax.imshow(np.vstack([top, bottom]), cmap="gray", aspect="auto")
-        uv_a, uv_b = np.asarray(item["uv_a"], float), np.asarray(item["uv_b"], float)
+        width = top.shape[1]
+        uv_a, uv_b = np.asarray(item["uv_a"], float).reshape(-1, 2), np.asarray(item["uv_b"], float).reshape(-1, 2)
+        n_matches = len(uv_a)
+        if n_matches > MAX_LINES:  # an even subset: a wall of lines hides the images
+            keep = np.linspace(0, n_matches - 1, MAX_LINES).astype(int)
+            uv_a, uv_b = uv_a[keep], uv_b[keep]
         if len(uv_a):
+            uv_a[:, 0] %= width  # the panorama wraps (keypoints found in the seam padding)
+            uv_b[:, 0] %= width
             segments = np.stack([uv_a, uv_b + [0.0, h]], axis=1)
             ax.add_collection(LineCollection(segments, colors="yellow", linewidths=0.5, alpha=0.7))
+        ax.set_xlim(0, width)
+        ax.set_ylim(top.shape[0] + bottom.shape[0], 0)
         colour = "tab:green" if item.get("good", True) else "tab:red"
-        ax.set_title(f"{item['a']} (top) - {item['b']} (bottom): {item['label']}, {len(uv_a)} matches",
+        ax.set_title(f"{item['a']} (top) - {item['b']} (bottom): {item['label']}, {n_matches} matches"
+                     + (f" ({MAX_LINES} drawn)" if n_matches > MAX_LINES else ""),
                      fontsize=8, color=colour)
         ax.set_xticks([])
         ax.set_yticks([])
     if not items:
         axes[0, 0].axis("off")
         axes[0, 0].text(0.5, 0.5, "no verified closures", ha="center", va="center")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout()  # no suptitle: the rows' titles are right under it (the page's heading says it)
     return _save(fig, path_png)
