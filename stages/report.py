@@ -177,10 +177,10 @@ def _closures_section(out: Path, env, meta: dict, frames_dir: Path, decisions, v
     best = set(order[:CLOSURES_SHOWN].tolist())
     verdict = {(int(a), int(b)): c for a, b, c in zip(*(verified.column(k).to_pylist() for k in
                                                         ("src", "dst", "consistent")))}
-    said = {True: ", consistent", False: ", REJECTED by consistency", None: ""}
+    said = {True: ", consistent", False: ", REJECTED", None: ""}
     items = [{"a": int(src[i]), "b": int(dst[i]), "relative_pose": poses[i], "good": i in best,
-              "label": f"{'best' if i in best else 'worst'}, score {score[i]:.3g} (thr {thr[i]:.3g})"
-                       f"{said[verdict.get((int(src[i]), int(dst[i])))]}"}
+              "label": f"{'best' if i in best else 'worst'}{said[verdict.get((int(src[i]), int(dst[i])))]}\n"
+                       f"score {score[i]:.3g} (threshold {thr[i]:.3g})"}
              for i in chosen]
     if meta["modality"] == "panorama":
         _add_keypoints(items, env, meta, frames_dir)
@@ -195,7 +195,8 @@ def _closures_section(out: Path, env, meta: dict, frames_dir: Path, decisions, v
             item["cloud_b"] = np.array(xyz[offsets[item["b"]]:offsets[item["b"] + 1]])
         image = closure_views.plot_cloud_overlays(out / "closures.png", items, heading)
         caption = ("verification clouds from above: the first frame's blue, the second's orange, moved into "
-                   "the first's frame by the edge's relative pose. Green titles: best by score, red: worst")
+                   "the first's frame by the edge's relative pose. Green titles: best by score, red: worst; REJECTED: "
+                   "by the consistency stage")
     return {"heading": heading, "images": [(image, caption)]}
 
 

@@ -190,15 +190,16 @@ def test_metric_curves_have_whole_number_epoch_ticks(tmp_path):
     original = plt.Figure.savefig
 
     def capture(fig, *args, **kwargs):
-        seen["ticks"] = [t for t in fig.axes[0].get_xticks() if 1 <= t <= 2]
+        seen.setdefault("ticks", []).append(list(fig.axes[0].get_xticks()))
         return original(fig, *args, **kwargs)
 
     plt.Figure.savefig = capture
     try:
         plot_metric_curves(tmp_path / "c.png", {"recall@1": [0.2, 0.4]}, "two epochs", epochs=[1, 2])
+        plot_metric_curves(tmp_path / "d.png", {"recall@1": [0.2]}, "one epoch")
     finally:
         plt.Figure.savefig = original
-    assert seen["ticks"] and all(float(t).is_integer() for t in seen["ticks"]), seen
+    assert seen["ticks"] == [[1.0, 2.0], [1.0]], seen  # today's bug: 2 epochs drawn on 0.0 ... 1.0
 
 
 @pytest.fixture(scope="module")

@@ -94,7 +94,8 @@ def plot_keypoint_matches(path_png, items: list[dict], title: str) -> object:
         ax.set_xlim(0, width)
         ax.set_ylim(top.shape[0] + bottom.shape[0], 0)
         colour = "tab:green" if item.get("good", True) else "tab:red"
-        ax.set_title(f"{item['a']} (top) - {item['b']} (bottom): {item['label']}, {n_matches} matches"
+        ax.set_title(f"{item['a']} (top) - {item['b']} (bottom): {item['label'].replace(chr(10), ', ')}, "
+                     f"{n_matches} matches"
                      + (f" ({MAX_LINES} drawn)" if n_matches > MAX_LINES else ""),
                      fontsize=8, color=colour)
         ax.set_xticks([])

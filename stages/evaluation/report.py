@@ -111,7 +111,13 @@ def plot_metric_curves(path_png, per_epoch: dict[str, list[float]], title: str,
         series = np.asarray(series, dtype=np.float64)
         xs = np.arange(1, len(series) + 1) if epochs is None else np.asarray(epochs[:len(series)])
         ax.plot(xs, series, marker="o", label=name)
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    shown = (np.asarray(epochs) if epochs is not None
+             else np.arange(1, max([len(v) for v in per_epoch.values()] + [1]) + 1))
+    if len(shown) <= 20:  # one tick per epoch (a single epoch too: a locator would give 0.95 ... 1.05)
+        ax.set_xticks(shown)
+        ax.set_xlim(shown.min() - 0.5, shown.max() + 0.5)
+    else:
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("epoch")
     ax.set_ylabel("value")
     ax.set_title(title)
