@@ -70,7 +70,7 @@ def test_rerun_column_reflects_the_cache_keys():
     evaluate = {r[0].strip("`"): r[5] for r in section_tables(text, "[evaluate]")}
     ingest = {r[0].strip("`"): r[5] for r in section_tables(text, "[ingest]")}
     assert runs["executor"].startswith("nothing") and runs["scheduler"].startswith("nothing")
-    assert evaluate["radius"] == "evaluate"
+    assert evaluate["radius"] == "evaluate, report"  # the report shows evaluate's metrics
     assert ingest["lidar_points"] == "everything"
 
 
