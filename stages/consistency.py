@@ -102,5 +102,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             summary["odometry_equals_ground_truth"] = True
             env.log.warning("consistency: the dataset's odometry is its ground-truth trajectory (a corrected "
                             "log?): the check is only as independent as that")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    # the file holds results only: timings go to the manifest (the returned summary), so the entry is
+    # bit-identical wherever it ran (local or dask, killed and resumed)
+    (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "seconds"}, indent=2))
     return summary

@@ -169,6 +169,8 @@ def test_every_stage_output_is_bitwise_identical(cluster_runs):
         (sorted(local), sorted(remote))
     for node in local:
         differing = sorted(name for name in local[node] if local[node][name] != remote[node].get(name))
+        if node == "report":  # the page shows each run's own stage times (its one wall-clock figure)
+            differing = [name for name in differing if name not in ("report.html", "stage_times.png")]
         assert not differing and set(local[node]) == set(remote[node]), f"{node}: {differing} differ"
 
 
