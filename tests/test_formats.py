@@ -43,6 +43,7 @@ def sample_tables():
         "epoch": pa.array([None, None, 2], pa.int32()),
         "relative_pose": pa.array([None, None, T[0].ravel().tolist()], pa.list_(pa.float64(), 16)),
         "consistent": pa.array([None, None, True], pa.bool_()),
+        "proposed_by": pa.array([None, None, "both"], pa.string()),
     }, schema=edges_schema())
     return frames, edges, T[0]
 
