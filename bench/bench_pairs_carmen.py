@@ -125,13 +125,10 @@ def _icp_defaults():
 
 def _icp_prepare(points, settings: dict) -> dict:
     from stages.geometry.scancontext import scan_context
-    try:
-        from stages.io.frames import _xyz, verification_cloud_of_finite
-    except ImportError:
-        from stages.frames import _xyz, verification_cloud_of_finite
+    from stages.io.frames import finite_xyz, verification_cloud_of_finite
     clouds, scs = [], []
     for raw in points:
-        pts = _xyz(raw)
+        pts = finite_xyz(raw)
         clouds.append(verification_cloud_of_finite(pts, np.linalg.norm(pts, axis=1), settings["verify_voxel"],
                                                    settings["max_range"], settings["normal_radius"],
                                                    settings["normal_max_nn"]))

@@ -22,12 +22,12 @@ SECTIONS = ("ingest",)
 
 
 def _prepare_lidar(raw: np.ndarray, index: int, p: dict) -> dict:
-    from stages.io.frames import _xyz, network_input_of_finite, verification_cloud_of_finite
+    from stages.io.frames import finite_xyz, network_input_of_finite, verification_cloud_of_finite
     from stages.geometry.scancontext import scan_context
     from stages.io.polar import polar_image
 
     # cloud_network_input and cloud_for_verification, sharing the finite points and their ranges
-    pts = _xyz(raw)
+    pts = finite_xyz(raw)
     ranges = np.linalg.norm(pts, axis=1)
     net = network_input_of_finite(pts, ranges, p["lidar_points"], p["min_range"], p["max_range"], seed=index)
     xyz, normals = verification_cloud_of_finite(pts, ranges, p["verify_voxel"], p["max_range"], p["normal_radius"],

@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from stages.io.frames import finite_xyz
+
 PLANAR_Z_TOL = 1e-6  # a scan whose |z| never exceeds this is a 2D laser scan
 SAMPLE_SCANS = 200  # scans measured (evenly spaced over the sequence)
 VOXEL_PER_RANGE = 0.01  # kiss-icp: voxel = max_range / 100 (here the 95th-percentile range)
@@ -24,12 +26,6 @@ MIN_POINTS_FLOOR, MIN_POINTS_CEIL = 10, 50
 RANGE_MARGIN = 1.1  # network range normalisation = this x the 95th-percentile range
 
 
-def _finite_xyz(points) -> np.ndarray:
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise ValueError(f"points must be (M, 3), got shape {pts.shape}")
-    pts = pts[:, :3].astype(np.float64, copy=False)
-    return pts[np.isfinite(pts).all(axis=1)]
 
 
 def voxel_count(xyz: np.ndarray, voxel: float) -> int:
@@ -50,7 +46,7 @@ def measure_scans(scans, sample: int = SAMPLE_SCANS) -> dict:
     picks = np.unique(np.linspace(0, n - 1, min(n, sample)).round().astype(int))
     ranges, counts, extents, max_abs_z = [], [], [], 0.0
     for i in picks:
-        xyz = _finite_xyz(scans[int(i)])
+        xyz = finite_xyz(scans[int(i)])
         r = np.linalg.norm(xyz, axis=1)
         xyz, r = xyz[r > 0], r[r > 0]
         counts.append(len(xyz))
@@ -80,7 +76,7 @@ def derive_settings(measured: dict, scans=None, voxel: float | None = None) -> d
         voxel = float(np.clip(VOXEL_PER_RANGE * measured["p95_range"], MIN_VOXEL, MAX_VOXEL))
     if scans is not None and len(scans):
         picks = np.unique(np.linspace(0, len(scans) - 1, min(len(scans), 50)).round().astype(int))
-        kept = float(np.median([voxel_count(_finite_xyz(scans[int(i)]), voxel) for i in picks]))
+        kept = float(np.median([voxel_count(finite_xyz(scans[int(i)]), voxel) for i in picks]))
     else:
         kept = measured["points_per_scan"]
     min_points = int(np.clip(math.floor(MIN_POINTS_SHARE * kept), MIN_POINTS_FLOOR, MIN_POINTS_CEIL))

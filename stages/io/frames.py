@@ -13,7 +13,7 @@ PLANAR_Z_TOL = 1e-6  # a scan whose |z| never exceeds this is a 2D laser scan
 _VOXEL_PASSES = 5  # at most this many tries of the voxel size that spreads the network input
 
 
-def _xyz(points) -> np.ndarray:
+def finite_xyz(points) -> np.ndarray:
     """The finite points of a cloud as float64 (M, 3); extra columns (intensity) dropped."""
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] < 3:
@@ -46,13 +46,13 @@ def cloud_network_input(points, n_points: int, min_range: float, max_range: floa
     Fewer points than needed: all of them plus random repeats. None: zeros. Deterministic for a seed.
     """
     _check_network_args(n_points, min_range, max_range)  # before the points, as always
-    pts = _xyz(points)
+    pts = finite_xyz(points)
     return network_input_of_finite(pts, np.linalg.norm(pts, axis=1), n_points, min_range, max_range, seed)
 
 
 def network_input_of_finite(pts: np.ndarray, r: np.ndarray, n_points: int, min_range: float, max_range: float,
                             seed: int) -> np.ndarray:
-    """cloud_network_input of finite float64 (M, 3) points `pts` (as _xyz gives them) with their ranges `r`.
+    """cloud_network_input of finite float64 (M, 3) points `pts` (as finite_xyz gives them) with their ranges `r`.
 
     Ingest computes both once per frame and shares them with cloud_for_verification (same numbers)."""
     _check_network_args(n_points, min_range, max_range)
@@ -97,7 +97,7 @@ def cloud_for_verification(points, voxel: float, max_range: float, normal_radius
     3D scans: open3d normals (hybrid radius / max-nn search). 2D scans (all z = 0): normals in the
     plane from PCA of 2D neighbours, so point-to-plane ICP constrains x, y and yaw.
     """
-    pts = _xyz(points)
+    pts = finite_xyz(points)
     return verification_cloud_of_finite(pts, np.linalg.norm(pts, axis=1), voxel, max_range, normal_radius,
                                         normal_max_nn)
 

@@ -12,7 +12,7 @@ MAX_PIXELS = 100_000_000  # per panorama
 MAX_IMAGE_BYTES = 1 << 30
 
 
-def _image_size(data: bytes) -> tuple[int, int] | None:
+def encoded_image_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) from a PNG or JPEG header without decoding; None when not recognised."""
     if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
         return struct.unpack(">II", data[16:24])
@@ -41,7 +41,7 @@ def read_image(path: Path) -> np.ndarray:
     if size > MAX_IMAGE_BYTES:
         raise DatasetError(f"image file of {size} bytes is over the limit", where=path)
     data = path.read_bytes()
-    dims = _image_size(data)
+    dims = encoded_image_size(data)
     if dims is not None and dims[0] * dims[1] > MAX_PIXELS:
         raise DatasetError(f"image of {dims[0]}x{dims[1]} pixels is over the limit of {MAX_PIXELS}", where=path)
     bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None

@@ -12,6 +12,8 @@ import struct
 
 import numpy as np
 
+from stages.io.images import encoded_image_size
+
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 LASERSCAN = "sensor_msgs/msg/LaserScan"
 IMAGE = "sensor_msgs/msg/Image"
@@ -168,7 +170,7 @@ def compressed_rgb(msg) -> np.ndarray:
     import cv2
 
     data = np.asarray(msg.data, dtype=np.uint8).reshape(-1)
-    size = _encoded_size(bytes(data[:65536]))
+    size = encoded_image_size(bytes(data[:65536]))
     if size is not None:
         _check_panorama(*size)
     bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if len(data) else None
@@ -177,24 +179,6 @@ def compressed_rgb(msg) -> np.ndarray:
     _check_panorama(bgr.shape[1], bgr.shape[0])
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
-
-def _encoded_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG or JPEG header, before decoding (refuse a decompression bomb early)."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
-        return struct.unpack(">II", data[16:24])
-    pos = 2 if data[:2] == b"\xff\xd8" else len(data)
-    while pos + 9 < len(data):
-        if data[pos] != 0xFF:
-            return None
-        marker = data[pos + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            pos += 2
-            continue
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            h, w = struct.unpack(">HH", data[pos + 5: pos + 9])
-            return w, h
-        pos += 2 + struct.unpack(">H", data[pos + 2: pos + 4])[0]
-    return None
 
 
 DECODERS = {POINTCLOUD2: pointcloud2_xyz, LASERSCAN: laserscan_xyz, IMAGE: image_rgb,
