@@ -71,10 +71,31 @@ def plot_trajectory_values(path_png, positions, values, title: str, *,
     return _save(fig, path_png)
 
 
+def draw_edge_groups(ax, xy: np.ndarray, groups) -> None:
+    """Edges between frame positions, one coloured group each: groups of (pairs (K, 2), colour, label,
+    zorder); empty groups are left out of the plot and its legend."""
+    from matplotlib.collections import LineCollection
+
+    for pairs, colour, label, zorder in groups:
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        if len(pairs):
+            segments = np.stack([xy[pairs[:, 0]], xy[pairs[:, 1]]], axis=1)
+            ax.add_collection(LineCollection(segments, colors=colour, linewidths=0.9, alpha=0.8, zorder=zorder,
+                                             label=f"{label} ({len(pairs)})"))
+
+
+def finish_map_axes(ax, title: str) -> None:
+    """Title, metre labels and an equal aspect for a top view whose extent the edges set too."""
+    ax.set_title(title)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.autoscale_view()
+
+
 def plot_edges(path_png, positions, pairs, correct, title: str) -> Path:
     """Trajectory with edges drawn between frame positions: green when correct, red when wrong."""
     plt = _pyplot()
-    from matplotlib.collections import LineCollection
 
     xy = _xy(positions)
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
@@ -83,20 +104,10 @@ def plot_edges(path_png, positions, pairs, correct, title: str) -> Path:
         raise ValueError(f"{pairs.shape[0]} edges but {correct.shape[0]} correctness flags")
     fig, ax = plt.subplots(figsize=(7, 6))
     ax.plot(xy[:, 0], xy[:, 1], color="0.5", lw=0.8, zorder=1)
-    for flag, colour, label in ((True, "tab:green", "correct"), (False, "tab:red", "wrong")):
-        sel = pairs[correct == flag]
-        if len(sel):
-            segments = np.stack([xy[sel[:, 0]], xy[sel[:, 1]]], axis=1)
-            ax.add_collection(LineCollection(segments, colors=colour, linewidths=0.9, alpha=0.8,
-                                             zorder=2 if flag else 3,
-                                             label=f"{label} ({len(sel)})"))
+    draw_edge_groups(ax, xy, ((pairs[correct], "tab:green", "correct", 2), (pairs[~correct], "tab:red", "wrong", 3)))
     if len(pairs):
         ax.legend(loc="best", fontsize=8)
-    ax.set_title(title)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.autoscale_view()
+    finish_map_axes(ax, title)
     return _save(fig, path_png)
 
 

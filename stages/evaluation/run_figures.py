@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.evaluation.report import _pyplot, _save, _xy
+from stages.evaluation.report import _pyplot, _save, _xy, draw_edge_groups, finish_map_axes
 
 # frame x frame image classes, drawn in this order (later ones on top)
 EDGE_CLASSES = (("temporal", "#9ecae1"), ("verification rejected", "#fdae6b"),
@@ -21,26 +21,16 @@ def plot_trajectory_closures(path_png, positions, consistent_pairs, rejected_pai
     """The trajectory (x, y) with the verified closures drawn between frame positions: consistent ones
     green, the ones the consistency stage rejected red, closures no consistency check judged blue."""
     plt = _pyplot()
-    from matplotlib.collections import LineCollection
 
     xy = _xy(positions)
     fig, ax = plt.subplots(figsize=(7, 6))
     ax.plot(xy[:, 0], xy[:, 1], color="0.45", lw=0.9, zorder=1, label="trajectory")
     ax.plot(xy[:1, 0], xy[:1, 1], "o", color="k", ms=4, zorder=4, label="first frame")
-    for pairs, colour, label, z in ((unchecked_pairs, "tab:blue", "verified (not checked)", 2),
-                                    (consistent_pairs, "tab:green", "consistent", 2),
-                                    (rejected_pairs, "tab:red", "rejected by consistency", 3)):
-        pairs = _pairs(pairs)
-        if len(pairs):
-            segments = np.stack([xy[pairs[:, 0]], xy[pairs[:, 1]]], axis=1)
-            ax.add_collection(LineCollection(segments, colors=colour, linewidths=0.9, alpha=0.8, zorder=z,
-                                             label=f"{label} ({len(pairs)})"))
+    draw_edge_groups(ax, xy, ((unchecked_pairs, "tab:blue", "verified (not checked)", 2),
+                              (consistent_pairs, "tab:green", "consistent", 2),
+                              (rejected_pairs, "tab:red", "rejected by consistency", 3)))
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(title)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.autoscale_view()
+    finish_map_axes(ax, title)
     return _save(fig, path_png)
 
 
