@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -22,16 +21,7 @@ from stages.geometry.paircheck import CHECK_SCHEMA  # noqa: E402
 from stages.geometry.posegraph import se2  # noqa: E402
 from stages.io.formats import frames_schema  # noqa: E402
 from stages.learning.labels import DECISIONS_SCHEMA, save_labels  # noqa: E402
-
-
-def _inv(T):
-    return np.linalg.inv(T)
-
-
-def loop(n=240, laps=3, radius=10.0):
-    per = n // laps
-    return np.stack([se2(radius * math.cos(2 * math.pi * i / per), radius * math.sin(2 * math.pi * i / per),
-                         2 * math.pi * i / per + math.pi / 2) for i in range(n)])
+from tests.test_posegraph import _inv, loop  # noqa: E402  (the same drifting-loop fixture data)
 
 
 def fake_upstream(tmp: Path, gt: np.ndarray, rng, dataset_odometry: np.ndarray | None = None):
@@ -87,7 +77,7 @@ def run_stage(tmp: Path, inputs: dict, **overrides) -> dict:
 
 def test_stage_chains_registrations_and_rejects_false_closures(tmp_path):
     rng = np.random.default_rng(0)
-    gt = loop()
+    gt = loop(240)
     inputs, good = fake_upstream(tmp_path, gt, rng)
     summary = run_stage(tmp_path, inputs)
     assert summary["odometry"] == "registrations" and summary["dof"] == 3
@@ -103,7 +93,7 @@ def test_stage_chains_registrations_and_rejects_false_closures(tmp_path):
 
 def test_stage_prefers_the_dataset_odometry_and_refuses_a_missing_one(tmp_path):
     rng = np.random.default_rng(1)
-    gt = loop()
+    gt = loop(240)
     inputs, good = fake_upstream(tmp_path, gt, rng, dataset_odometry=se2(3, 4, 1.0)[None] @ gt)
     summary = run_stage(tmp_path, inputs)
     assert summary["odometry"] == "dataset"
