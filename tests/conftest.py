@@ -38,6 +38,17 @@ def sim_panorama(tmp_path_factory) -> Path:
     return out
 
 
+
+@pytest.fixture(scope="session")
+def lidar40(sim_lidar, tmp_path_factory) -> Path:
+    """The first 40 frames of sim_lidar with their ground-truth poses (scans linked, never copied)."""
+    data = tmp_path_factory.mktemp("lidar40") / "lidar40"
+    (data / "scans").mkdir(parents=True)
+    for src in sorted((sim_lidar / "scans").iterdir())[:40]:
+        (data / "scans" / src.name).symlink_to(src)
+    (data / "poses.txt").write_text("\n".join((sim_lidar / "poses.txt").read_text().splitlines()[:40]) + "\n")
+    return data
+
 # The small LiDAR run most modules read (never modify): two epochs so some loop closures get verified.
 SMALL_LIDAR_ARGS = ["--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "train.queries_per_batch=8",
                     "--quiet", "--set", "run.torch_threads=1"]

@@ -8,8 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 from pipeline import codehash
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,23 +54,13 @@ def _ran(stderr: str) -> list[str]:
     return [line.split()[0] for line in stderr.splitlines() if " ran in " in line]
 
 
-@pytest.fixture(scope="module")
-def small_lidar_with_poses(sim_lidar, tmp_path_factory) -> Path:
-    data = tmp_path_factory.mktemp("codehash") / "lidar40"
-    (data / "scans").mkdir(parents=True)
-    for src in sorted((sim_lidar / "scans").iterdir())[:40]:
-        (data / "scans" / src.name).symlink_to(src)
-    (data / "poses.txt").write_text("\n".join((sim_lidar / "poses.txt").read_text().splitlines()[:40]) + "\n")
-    return data
-
-
-def test_an_edited_helper_module_reruns_exactly_the_stages_that_use_it(small_lidar_with_poses, tmp_path):
+def test_an_edited_helper_module_reruns_exactly_the_stages_that_use_it(lidar40, tmp_path):
     root = copy_tree(tmp_path / "tree")
     run_dir = tmp_path / "run"
     env = dict(os.environ, PYTHONPATH=str(root))
 
     def run() -> list[str]:
-        result = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(small_lidar_with_poses),
+        result = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(lidar40),
                                  "--out", str(run_dir), *SMALL], capture_output=True, text=True, cwd=root, env=env,
                                 timeout=600)
         assert result.returncode == 0, result.stderr

@@ -37,21 +37,10 @@ PACKAGE_DIRS = ("pipeline", "stages", "schemas")
 
 
 @pytest.fixture(scope="module")
-def small_lidar(sim_lidar, tmp_path_factory) -> Path:
-    data = tmp_path_factory.mktemp("reliability") / "lidar40"
-    (data / "scans").mkdir(parents=True)
-    for src in sorted((sim_lidar / "scans").iterdir())[:40]:
-        (data / "scans" / src.name).symlink_to(src)
-    poses = (sim_lidar / "poses.txt").read_text().splitlines()[:40]
-    (data / "poses.txt").write_text("\n".join(poses) + "\n")
-    return data
-
-
-@pytest.fixture(scope="module")
-def reference(small_lidar, tmp_path_factory) -> tuple[Path, dict]:
+def reference(lidar40, tmp_path_factory) -> tuple[Path, dict]:
     """An uninterrupted run (node order and reference seconds per node)."""
     run_dir = tmp_path_factory.mktemp("reliability-ref") / "run"
-    return run_dir, reference_run(small_lidar, run_dir, ARGS, timeout=600)
+    return run_dir, reference_run(lidar40, run_dir, ARGS, timeout=600)
 
 
 def copy_run(src: Path, dst: Path) -> Path:
@@ -83,10 +72,10 @@ def config_for(args: list[str]):
 # 1. kill anywhere, resume exactly
 
 
-def test_sigkill_inside_stages_then_resume_gives_identical_exports(small_lidar, reference, tmp_path):
+def test_sigkill_inside_stages_then_resume_gives_identical_exports(lidar40, reference, tmp_path):
     ref_dir, info = reference
     kills = plan_kills(info["order"], info["seconds"], 3, seed=11, targets=["calibrate", "train@1", "verify@2"])
-    campaign = run_campaign(small_lidar, tmp_path, ARGS, ref_dir, info["order"], info["seconds"], kills,
+    campaign = run_campaign(lidar40, tmp_path, ARGS, ref_dir, info["order"], info["seconds"], kills,
                             timeout=300)
     report = [asdict(k) for k in kills]
     assert "evaluate" in info["order"] and (ref_dir / "report" / "metrics.json").is_file()  # compared below
@@ -135,7 +124,7 @@ def captured_log():
         logger.setLevel(level)
 
 
-def test_truncated_and_altered_entry_files_are_detected_redone_and_identical(small_lidar, reference, tmp_path):
+def test_truncated_and_altered_entry_files_are_detected_redone_and_identical(lidar40, reference, tmp_path):
     from pipeline.job import run_job
 
     ref_dir, _ = reference
@@ -151,7 +140,7 @@ def test_truncated_and_altered_entry_files_are_detected_redone_and_identical(sma
     net_input.write_bytes(bytes(data))
 
     with captured_log() as lines:
-        run_job(small_lidar, run_dir, config_for(ARGS), quiet=True)  # in-process: no start-up cost
+        run_job(lidar40, run_dir, config_for(ARGS), quiet=True)  # in-process: no start-up cost
     text = "\n".join(lines)
     warnings = [line for line in lines if "redoing it" in line]
     assert len(warnings) == 2, text  # one line per damaged entry
@@ -168,7 +157,7 @@ def test_truncated_and_altered_entry_files_are_detected_redone_and_identical(sma
 # 3. faults: disk full, Ctrl-C
 
 
-def test_disk_full_inside_a_stage_is_one_clean_error_and_a_rerun_succeeds(small_lidar, reference, tmp_path,
+def test_disk_full_inside_a_stage_is_one_clean_error_and_a_rerun_succeeds(lidar40, reference, tmp_path,
                                                                           monkeypatch):
     from pipeline.job import run_job
 
@@ -186,7 +175,7 @@ def test_disk_full_inside_a_stage_is_one_clean_error_and_a_rerun_succeeds(small_
 
     monkeypatch.setattr(np, "save", disk_full_in_export)
     with pytest.raises(PipelineError) as info:
-        run_job(small_lidar, run_dir, config_for(ARGS), quiet=True)
+        run_job(lidar40, run_dir, config_for(ARGS), quiet=True)
     message = str(info.value)
     assert info.value.exit_code == 2 and "No space left on device" in message and "\n" not in message
     assert f"cache/export/{export_entry.name}.partial" in message  # names the path being written
@@ -196,7 +185,7 @@ def test_disk_full_inside_a_stage_is_one_clean_error_and_a_rerun_succeeds(small_
     assert not (run_dir / "lock").exists()
 
     monkeypatch.undo()
-    run_job(small_lidar, run_dir, config_for(ARGS), quiet=True)
+    run_job(lidar40, run_dir, config_for(ARGS), quiet=True)
     assert compare_runs(ref_dir, run_dir) == []
 
 
@@ -220,7 +209,7 @@ def _resize(mount: Path, size_bytes: int) -> None:
     subprocess.run(["mount", "-o", f"remount,size={size_bytes}", str(mount)], check=True)
 
 
-def test_full_filesystem_exits_2_with_one_line_and_resumes(small_lidar, reference, small_filesystem):
+def test_full_filesystem_exits_2_with_one_line_and_resumes(lidar40, reference, small_filesystem):
     from pipeline.job import run_job
 
     ref_dir, _ = reference
@@ -232,7 +221,7 @@ def test_full_filesystem_exits_2_with_one_line_and_resumes(small_lidar, referenc
     _resize(small_filesystem, used + checkpoint_size // 2)  # train@2's checkpoint cannot fit
 
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(small_lidar), "--out", str(run_dir), *ARGS, "--quiet"]
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(lidar40), "--out", str(run_dir), *ARGS, "--quiet"]
     full = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     lines = full.stderr.strip().splitlines()
     assert full.returncode == 2, full.stderr
@@ -242,11 +231,11 @@ def test_full_filesystem_exits_2_with_one_line_and_resumes(small_lidar, referenc
     assert not list(train2.parent.glob(f"{train2.name}.partial/.checkpoint.pt.*")), "temp file left behind"
 
     _resize(small_filesystem, used + 64 * checkpoint_size)
-    run_job(small_lidar, run_dir, config_for(ARGS), quiet=True)  # the same run, in-process (no start-up)
+    run_job(lidar40, run_dir, config_for(ARGS), quiet=True)  # the same run, in-process (no start-up)
     assert compare_runs(ref_dir, run_dir) == []
 
 
-def test_ctrl_c_exits_130_with_one_line_and_resumes_cleanly(small_lidar, reference, tmp_path):
+def test_ctrl_c_exits_130_with_one_line_and_resumes_cleanly(lidar40, reference, tmp_path):
     from pipeline.job import run_job
 
     ref_dir, _ = reference
@@ -254,7 +243,7 @@ def test_ctrl_c_exits_130_with_one_line_and_resumes_cleanly(small_lidar, referen
     for node in ("calibrate", "train@1"):  # a few seconds of work to interrupt
         shutil.rmtree(entry_of(run_dir, node))
     log = tmp_path / "interrupted.stderr"
-    proc = start_run(small_lidar, run_dir, ARGS, log)
+    proc = start_run(lidar40, run_dir, ARGS, log)
     deadline = time.monotonic() + 120
     while "temporal" not in finished_nodes(log.read_text()) and proc.poll() is None:
         assert time.monotonic() < deadline, log.read_text()
@@ -269,7 +258,7 @@ def test_ctrl_c_exits_130_with_one_line_and_resumes_cleanly(small_lidar, referen
     assert not (run_dir / "lock").exists()  # released, not left stale
     assert all_entries_intact(run_dir) == []
 
-    run_job(small_lidar, run_dir, config_for(ARGS), quiet=True)  # the same run, in-process (no start-up)
+    run_job(lidar40, run_dir, config_for(ARGS), quiet=True)  # the same run, in-process (no start-up)
     assert compare_runs(ref_dir, run_dir) == []
 
 
@@ -359,7 +348,7 @@ def _set_manifest_entry(entry: Path, rel: str) -> None:
     (entry / MANIFEST).write_text(json.dumps(manifest))
 
 
-def test_malicious_checkpoints_are_refused_not_executed(small_lidar, reference, tmp_path):
+def test_malicious_checkpoints_are_refused_not_executed(lidar40, reference, tmp_path):
     import torch
 
     from pipeline.job import run_job
@@ -389,7 +378,7 @@ def test_malicious_checkpoints_are_refused_not_executed(small_lidar, reference, 
     _set_manifest_entry(train1, "checkpoint.pt")
     shutil.rmtree(entry_of(run_dir, "train@2"))
     with pytest.raises(PipelineError, match="checkpoint.pt"):
-        run_job(small_lidar, run_dir, config_for(ARGS), quiet=True)
+        run_job(lidar40, run_dir, config_for(ARGS), quiet=True)
     assert not marker.exists()
 
     # a shared RUN/model whose weights were swapped (a new file: the cache entry behind it is untouched)
@@ -397,5 +386,5 @@ def test_malicious_checkpoints_are_refused_not_executed(small_lidar, reference, 
     weights.unlink()
     shutil.copyfile(zipped, weights)
     with pytest.raises(PipelineError, match="weights.pt"):
-        embed_dataset(run_dir / "model", small_lidar, tmp_path / "d.npy")
+        embed_dataset(run_dir / "model", lidar40, tmp_path / "d.npy")
     assert not marker.exists() and not (tmp_path / "d.npy").exists()
