@@ -228,7 +228,12 @@ def entry() -> None:
     # A shell starting us in the background without job control leaves SIGINT ignored; an interrupt sent
     # to the process must still stop the run cleanly between items.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    app()
+    try:
+        app()
+    except KeyboardInterrupt:
+        # a second interrupt during the first one's clean-up (workers stopping, the lock released) must not
+        # end the process as killed by SIGINT: the run has already said what it kept
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":
