@@ -4,10 +4,11 @@ Along the outbound leg of the simulated reverse route (bench_quality's `reverse:
 every 4th frame is a reference; each query is rendered at a reference place turned by 180 degrees and moved
 sideways by d metres (d = 0 ... 4), and retrieval ranks all references. Recall@1 = the top-ranked reference
 is the query's own place (within 3 m along the route). Descriptors: Scan Context (ring key + column-shift
-re-rank, as the `scancontext` variant) and the trained network of a run (polar backbone or PointNetVLAD),
-taken from RUN/model.
+re-rank, as the `scancontext` variant) and the trained network of each run (polar, bev or PointNetVLAD
+backbone), taken from RUN/model and fed as `embed` feeds a new sequence (stages/learning/embedding.py).
 
-    python bench/bench_lateral.py --run runs/bench/quality-reverse-700-tfvpr [--frames 700]
+    python bench/bench_lateral.py --run runs/bench/quality-reverse-700-tfvpr \
+        --run "tfvpr, bev=runs/x/reverse-700-bev" [--frames 700]
 """
 from __future__ import annotations
 
@@ -26,7 +27,8 @@ OFFSETS = (0.0, 1.0, 2.0, 3.0, 4.0)
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", type=Path, action="append", required=True, help="run dir(s) with a model/")
+    parser.add_argument("--run", action="append", required=True,
+                        help="run dir with a model/, or LABEL=RUN (the table column; default: the dir's name)")
     parser.add_argument("--frames", type=int, default=700, help="N of the reverse route (its outbound leg)")
     parser.add_argument("--every", type=int, default=4)
     args = parser.parse_args()
@@ -58,12 +60,16 @@ def main() -> None:
 
     ref_clouds = [render(route.poses[i], i, i // ROUTE_BLOCK_FRAMES) for i in refs]
     models = []
-    for run in args.run:
+    for given in args.run:
+        label, _, path = given.rpartition("=")
+        run = Path(path)
         model, extra = load_model(run / "model")
-        models.append((run.name, model.eval(), extra["ingest"], backbone_of(model)))
+        backbone = backbone_of(model)
+        models.append((label or f"{run.name} ({backbone})", model.eval(), extra["ingest"], backbone))
 
     def describe(clouds, params, backbone, model):
-        x = np.stack([network_input(c, k, "lidar", params, backbone) for k, c in enumerate(clouds)]).astype(np.float32)
+        x = np.stack([network_input(c, k, "lidar", params, backbone, model)
+                      for k, c in enumerate(clouds)]).astype(np.float32)
         with torch.no_grad():
             return model(torch.from_numpy(x)).numpy()
 
@@ -91,7 +97,7 @@ def main() -> None:
         for (name, model, params, backbone), refs_d in zip(models, ref_desc):
             q = describe(queries, params, backbone, model)
             nearest = np.argmin(((q[:, None] - refs_d[None]) ** 2).sum(-1), axis=1)
-            row[f"{name} ({backbone})"] = float(np.mean(np.abs(nearest - np.arange(n)) * args.every <= 3))
+            row[name] = float(np.mean(np.abs(nearest - np.arange(n)) * args.every <= 3))
         rows.append(row)
         print(row, flush=True)
     save("lateral", {"frames": args.frames, "references": int(len(refs)), "rows": rows})

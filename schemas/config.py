@@ -85,11 +85,18 @@ class NetConfig(Section):
     clusters: int = Field(16, ge=2, description="NetVLAD clusters")
     point_widths: list[int] = Field([32, 64, 128], min_length=1, description="PointNet per-point MLP widths")
     image_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="panorama CNN channel widths")
-    backbone: Literal["polar", "pointnetvlad"] = Field(
+    backbone: Literal["polar", "bev", "pointnetvlad"] = Field(
         "polar", description="LiDAR / 2D laser: polar = the panoramas' circular CNN + NetVLAD on a rings x sectors "
-        "polar image of each scan (exactly invariant to a turn by whole sectors); pointnetvlad = PointNetVLAD on "
-        "points (with yaw_orbit)")
+        "polar image of each scan (exactly invariant to a turn by whole sectors); bev = a C4 rotation-equivariant "
+        "CNN + NetVLAD on a bird's-eye-view image (exactly invariant to quarter turns; equal cells, so a "
+        "sideways offset is a shift of the image); pointnetvlad = PointNetVLAD on points (with yaw_orbit)")
     polar_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="polar backbone CNN channel widths")
+    bev_widths: list[int] = Field([8, 16, 32, 64], min_length=1, description="bev backbone: C4 group-convolution "
+                                  "widths (each x 4 orientations), a 2x2 max-pool between them")
+    bev_cells: int = Field(64, ge=2, description="bev backbone input: cells per side of the square image (divisible "
+                           "by 2 ** (len(bev_widths) - 1))")
+    bev_radius: float = Field(40.0, gt=0, description="metres; bev backbone input: returns within this range, the "
+                              "image spans +- this (cell = 2 radius / bev_cells)")
     yaw_orbit: int = Field(1, ge=1, le=16, description="pointnetvlad: K > 1 pools the cloud turned by 360/K degree "
                            "steps as one point set (yaw invariance built in; K = 4 trains about 7x slower); 1 = plain "
                            "PointNetVLAD")

@@ -25,15 +25,27 @@ def input_file(modality: str, net: dict) -> str:
     return "polar_input.npy" if modality == "lidar" and net["backbone"] == "polar" else "net_input.npy"
 
 
-def build_model(modality: str, net: dict, input_shape: tuple[int, ...]):
+def build_model(modality: str, net: dict, input_shape: tuple[int, ...], bev: dict | None = None):
     from stages.learning.nets import build_network
 
     if modality == "lidar":
-        widths = net["polar_widths"] if net["backbone"] == "polar" else net["point_widths"]
+        widths = {"polar": net["polar_widths"], "bev": net["bev_widths"]}.get(net["backbone"], net["point_widths"])
     else:
         widths = net["image_widths"]
     return build_network(modality, tuple(widths), net["clusters"], net["out_dim"], input_shape=input_shape,
-                         yaw_orbit=net["yaw_orbit"], backbone=net["backbone"])
+                         yaw_orbit=net["yaw_orbit"], backbone=net["backbone"], bev=bev)
+
+
+def bev_inputs(frames_dir: Path, meta: dict, net: dict) -> tuple[np.ndarray, dict]:
+    """The bev backbone's images, rasterised from ingest's verification clouds (kept for ICP anyway, so ingest
+    stays as it is for the other backbones), and how (radius; the voxel of 2D laser scans, which ingest derives
+    from the data: a new sequence is downsampled with it too)."""
+    from stages.io.bev import bev_images_of_ingest
+
+    sensor = meta.get("sensor_settings") or {}
+    voxel = sensor.get("voxel") if sensor.get("planar") else None
+    return bev_images_of_ingest(frames_dir, net["bev_cells"], net["bev_radius"]), \
+        {"radius": net["bev_radius"], "voxel": voxel}
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
@@ -45,11 +57,15 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg, net = conf["train"], conf["net"]
     meta = json.loads((inputs["frames"] / "meta.json").read_text())
     modality = meta["modality"]
-    data = np.load(inputs["frames"] / input_file(modality, net), mmap_mode="r")
+    bev = None
+    if modality == "lidar" and net["backbone"] == "bev":
+        data, bev = bev_inputs(inputs["frames"], meta, net)
+    else:
+        data = np.load(inputs["frames"] / input_file(modality, net), mmap_mode="r")
     sets, _ = load_labels(inputs["labels"])
     seed = epoch_seed(conf["seed"], env.epoch)
     torch.manual_seed(seed)
-    model = build_model(modality, net, tuple(data.shape[1:])).to(env.device)
+    model = build_model(modality, net, tuple(data.shape[1:]), bev).to(env.device)
     optimizer = make_optimizer(model, lr=cfg["lr"], weight_decay=cfg["weight_decay"])
     if "model" in inputs:
         load_checkpoint(inputs["model"] / "checkpoint.pt", model, optimizer)

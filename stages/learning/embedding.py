@@ -8,10 +8,17 @@ import numpy as np
 from schemas.errors import DatasetError
 
 
-def network_input(raw: np.ndarray, index: int, modality: str, p: dict, backbone: str = "pointnetvlad") -> np.ndarray:
+def network_input(raw: np.ndarray, index: int, modality: str, p: dict, backbone: str = "pointnetvlad",
+                  model=None) -> np.ndarray:
+    """One frame as the network reads it; the bev backbone also needs its `model` (how it rasterises)."""
     from stages.io.frames import cloud_network_input, panorama_network_input
     from stages.io.polar import polar_image
 
+    if modality == "lidar" and backbone == "bev":
+        from stages.io.bev import bev_image, voxel_cloud
+
+        cloud = voxel_cloud(raw, model.voxel or p["verify_voxel"], p["max_range"])
+        return bev_image(cloud, model.input_shape[1], model.radius)
     if modality == "lidar" and backbone == "polar":
         return polar_image(raw, p["polar_rings"], p["polar_sectors"], p["min_range"], p["max_range"])
     if modality == "lidar":
@@ -33,7 +40,7 @@ def embed_dataset(model_dir: Path, dataset_dir: Path, out: Path, batch: int = 64
         raise DatasetError(f"the model was trained on {extra['modality']} data, this dataset is {spec.modality}",
                            where=dataset_dir)
     params = extra["ingest"]
-    inputs = np.stack([network_input(load_frame(spec, i), i, spec.modality, params, backbone_of(model))
+    inputs = np.stack([network_input(load_frame(spec, i), i, spec.modality, params, backbone_of(model), model)
                        for i in range(len(spec.frames))]).astype(np.float32)
     descriptors = embed(model, inputs, batch_size=batch).astype(np.float32)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,7 @@
 """Descriptor networks of TF-VPR: one circular CNN + NetVLAD on cylinder images (panoramas, and the polar
-images of LiDAR / 2D laser scans: the default `polar` backbone), and PointNetVLAD on points (the
-`pointnetvlad` backbone); their JSON spec, save/load, and the augmentations (yaw rotation, azimuth roll).
+images of LiDAR / 2D laser scans: the default `polar` backbone), a C4 rotation-equivariant CNN + NetVLAD on
+bird's-eye-view images of scans (the `bev` backbone), and PointNetVLAD on points (the `pointnetvlad`
+backbone); their JSON spec, save/load, and the augmentations (yaw rotation, azimuth roll, image turn).
 
 PointNetVLAD alone is not yaw-invariant, and random-yaw augmentation does not make it so (a frame turned by
 180 degrees found itself first in 3 to 10 % of cases): with `yaw_orbit` K > 1 the cloud and its copies turned
@@ -179,20 +180,106 @@ def PanoramaNetVLAD(widths: tuple[int, ...] = (16, 32, 64, 128), clusters: int =
     return CylinderNetVLAD(widths, clusters, out_dim, input_shape, azimuth_stride=2, modality="panorama")
 
 
-BACKBONES = ("polar", "pointnetvlad")  # LiDAR / 2D laser; panoramas always use the cylinder network
+class LiftC4(nn.Module):
+    """Lifting convolution of the rotation group C4: (B, Cin, H, W) -> (B, Cout, 4, H, W), orientation r holding
+    the response to the filter turned by r quarter turns. Turning the input by 90 degrees turns every map
+    and shifts the orientation axis by one (zero padding and odd kernels keep this exact)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size, kernel_size))
+        self.bias = nn.Parameter(torch.zeros(out_channels))
+        nn.init.kaiming_uniform_(self.weight, a=5 ** 0.5)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.weight.shape[0]
+        weight = torch.cat([torch.rot90(self.weight, r, dims=(2, 3)) for r in range(4)])  # (4 Cout, Cin, k, k)
+        y = F.conv2d(x, weight, padding=self.weight.shape[-1] // 2)
+        return y.unflatten(1, (4, out)).transpose(1, 2) + self.bias[None, :, None, None, None]
+
+
+class GroupConvC4(nn.Module):
+    """Group convolution on C4 feature maps (B, Cin, 4, H, W) -> (B, Cout, 4, H, W): for output orientation r
+    the filter is turned by r quarter turns and its input-orientation axis shifted by r, which keeps the
+    equivariance of LiftC4 through the layers. One conv2d over the orientations stacked as channels."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, 4, kernel_size, kernel_size))
+        self.bias = nn.Parameter(torch.zeros(out_channels))
+        nn.init.kaiming_uniform_(self.weight, a=5 ** 0.5)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out, cin, _, k, _ = self.weight.shape
+        weight = torch.cat([torch.rot90(torch.roll(self.weight, r, dims=2), r, dims=(3, 4)) for r in range(4)])
+        y = F.conv2d(x.flatten(1, 2), weight.reshape(4 * out, cin * 4, k, k), padding=k // 2)
+        return y.unflatten(1, (4, out)).transpose(1, 2) + self.bias[None, :, None, None, None]
+
+
+class BEVNetVLAD(nn.Module):
+    """(B, C, cells, cells) bird's-eye-view images of scans -> (B, out_dim) unit descriptors (BEVPlace++ / REIN
+    style: a rotation-equivariant CNN, then NetVLAD).
+
+    Per width: a C4 convolution (the first lifts the image to the group), BatchNorm shared by the four
+    orientations, ReLU, and a 2x2 max-pool between widths (a stride-2 convolution would sample a grid that a
+    quarter turn does not map onto itself). The last map is max-pooled over the orientations, which makes it
+    turn with the image but not change its values, and NetVLAD pools its positions in any order: the
+    descriptor is exactly invariant to a turn by 90 degrees (cells divisible by 2 ** (len(widths) - 1)) and,
+    being orderless over positions, changes little when the scene shifts by a few cells (a lateral offset).
+    Yaw augmentation (turn_images) teaches the turns in between. `radius` and `voxel` say how the images
+    were rasterised (stages/io/bev.py), so a new sequence gets the same input."""
+
+    modality = "lidar"
+
+    def __init__(self, widths: tuple[int, ...] = (8, 16, 32, 64), clusters: int = 16, out_dim: int = 256,
+                 input_shape: tuple[int, ...] | None = None, radius: float = 40.0, voxel: float | None = None):
+        super().__init__()
+        self.widths = tuple(int(w) for w in widths)
+        self.clusters = int(clusters)
+        self.out_dim = int(out_dim)
+        self.input_shape = tuple(input_shape) if input_shape else (3, 64, 64)
+        self.radius = float(radius)
+        self.voxel = None if voxel is None else float(voxel)
+        cells = int(self.input_shape[1])
+        if self.input_shape[1] != self.input_shape[2] or cells % (2 ** (len(self.widths) - 1)):
+            raise PipelineError(f"the bev backbone needs square images whose side is divisible by "
+                                f"{2 ** (len(self.widths) - 1)}, got {self.input_shape}", where="net.bev_cells")
+        layers: list[nn.Module] = []
+        channels = int(self.input_shape[0])
+        for k, width in enumerate(self.widths):
+            if k:
+                layers.append(nn.MaxPool3d((1, 2, 2)))
+            layers += [LiftC4(channels, width) if k == 0 else GroupConvC4(channels, width),
+                       nn.BatchNorm3d(width), nn.ReLU(inplace=True)]
+            channels = width
+        self.cnn = nn.Sequential(*layers)
+        self.head = _DescriptorHead(channels, self.clusters, self.out_dim)
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        """Orientation-pooled feature map (B, C, H', W') before NetVLAD."""
+        return self.cnn(images).amax(dim=2)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(images).flatten(2))
+
+
+BACKBONES = ("polar", "bev", "pointnetvlad")  # LiDAR / 2D laser; panoramas always use the cylinder network
 
 
 def backbone_of(model: nn.Module) -> str:
     if isinstance(model, PointNetVLAD):
         return "pointnetvlad"
+    if isinstance(model, BEVNetVLAD):
+        return "bev"
     return "polar" if model.modality == "lidar" else "cylinder"
 
 
 def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim: int,
                   input_shape: tuple[int, ...] | None = None, yaw_orbit: int = 1,
-                  backbone: str = "pointnetvlad") -> nn.Module:
+                  backbone: str = "pointnetvlad", bev: dict | None = None) -> nn.Module:
     """A fresh network; its initial weights come from torch's global seed (torch.manual_seed before).
-    LiDAR: backbone "pointnetvlad" on (P, 3) points or "polar" on (C, rings, sectors) polar images."""
+    LiDAR: backbone "pointnetvlad" on (P, 3) points, "polar" on (C, rings, sectors) polar images or "bev" on
+    (C, cells, cells) bird's-eye-view images (`bev`: their radius and voxel, see BEVNetVLAD)."""
     if modality not in MODALITIES:
         raise PipelineError(f"unknown modality {modality!r}; expected one of {MODALITIES}", where="modality")
     if not widths or any(int(w) < 1 for w in widths) or int(clusters) < 1 or int(out_dim) < 1:
@@ -205,6 +292,11 @@ def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim
             raise PipelineError(f"the polar backbone needs input_shape (C, rings, sectors), got {input_shape}",
                                 where="net.backbone")
         return CylinderNetVLAD(tuple(widths), clusters, out_dim, input_shape, azimuth_stride=1, modality="lidar")
+    if modality == "lidar" and backbone == "bev":
+        if not input_shape or len(input_shape) != 3:
+            raise PipelineError(f"the bev backbone needs input_shape (C, cells, cells), got {input_shape}",
+                                where="net.backbone")
+        return BEVNetVLAD(tuple(widths), clusters, out_dim, input_shape, **(bev or {}))
     if modality == "lidar":
         raise PipelineError(f"unknown backbone {backbone!r}; expected one of {BACKBONES}", where="net.backbone")
     return PanoramaNetVLAD(tuple(widths), clusters, out_dim, input_shape)
@@ -218,6 +310,8 @@ def network_spec(model: nn.Module) -> dict[str, Any]:
         spec["yaw_orbit"] = model.yaw_orbit
     if backbone_of(model) == "polar":
         spec["backbone"] = "polar"
+    if backbone_of(model) == "bev":
+        spec.update(backbone="bev", bev={"radius": model.radius, "voxel": model.voxel})
     return spec
 
 
@@ -225,7 +319,8 @@ def network_from_spec(spec: dict[str, Any]) -> nn.Module:
     try:
         return build_network(spec["modality"], tuple(int(w) for w in spec["widths"]), int(spec["clusters"]),
                              int(spec["out_dim"]), tuple(int(s) for s in spec.get("input_shape") or ()) or None,
-                             yaw_orbit=int(spec.get("yaw_orbit", 1)), backbone=spec.get("backbone", "pointnetvlad"))
+                             yaw_orbit=int(spec.get("yaw_orbit", 1)), backbone=spec.get("backbone", "pointnetvlad"),
+                             bev=spec.get("bev"))
     except (KeyError, TypeError, ValueError) as exc:
         raise PipelineError(f"invalid network spec ({type(exc).__name__}: {exc})", where=SPEC_FILE) from exc
 
@@ -313,6 +408,16 @@ def roll_fraction(images: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     frac = (shift - whole).to(images.dtype)[:, None, None, None]
     base = roll_azimuth(images, whole.long())
     return base * (1 - frac) + roll_azimuth(base, torch.ones_like(whole).long()) * frac
+
+
+def turn_images(images: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Turn square images (B, C, H, W) about their centre by `angle` (B,) radians, bilinearly, zeros outside:
+    a BEV image of the sensor turned by that angle (up to resampling)."""
+    cos, sin = torch.cos(angle).to(images.dtype), torch.sin(angle).to(images.dtype)
+    zero = torch.zeros_like(cos)
+    theta = torch.stack([torch.stack([cos, -sin, zero], 1), torch.stack([sin, cos, zero], 1)], 1)
+    grid = F.affine_grid(theta, list(images.shape), align_corners=False)
+    return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
 def panorama_to_input(images: np.ndarray) -> np.ndarray:

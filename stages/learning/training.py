@@ -17,8 +17,8 @@ import torch
 from torch import nn
 
 from schemas.errors import PipelineError
-from stages.learning.nets import (atomic_write_bytes, load_into, load_state, network_spec, roll_azimuth, roll_fraction,
-                                  rotate_yaw)
+from stages.learning.nets import (atomic_write_bytes, backbone_of, load_into, load_state, network_spec, roll_azimuth,
+                                  roll_fraction, rotate_yaw, turn_images)
 
 # Sizes measured to train one epoch over 2,000 frames in well under 60 s on 2 CPU cores (bench/bench_train.py).
 DEFAULT_QUERIES_PER_BATCH = 16
@@ -150,8 +150,11 @@ def _to_tensor(batch: np.ndarray, device: str) -> torch.Tensor:
     return torch.from_numpy(np.array(batch, dtype=np.float32)).to(device)  # a writable copy of the memmap rows
 
 
-def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator) -> torch.Tensor:
+def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator, backbone: str = "") -> torch.Tensor:
     count = frames.shape[0]
+    if backbone == "bev":  # BEV images: a turn by any angle (the network is exact at quarter turns only)
+        angle = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, size=count).astype(np.float32))
+        return turn_images(frames, angle.to(frames.device))
     if frames.ndim == 4 and modality == "lidar":  # polar images: a turn by any fraction of the sectors
         shift = torch.from_numpy(rng.uniform(0.0, frames.shape[-1], size=count).astype(np.float32))
         return roll_fraction(frames, shift.to(frames.device))
@@ -221,7 +224,7 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
 
         frames = _to_tensor(inputs[unique], device)
         if augment:
-            frames = _augment(frames, modality, rng)
+            frames = _augment(frames, modality, rng, backbone_of(model))
         embedding = model(frames)
         frames_embedded += len(unique)
 
