@@ -20,7 +20,8 @@ from bench.common import RESULTS, ROOT, run_cli, save  # noqa: E402
 
 VARIANTS = ("sptm", "sptm+a", "sptm+f", "tfvpr", "supervised", "baseline")
 BASELINES = {"lidar": "scancontext", "carmen": "scancontext", "panorama": "vlad", "kitti00": "scancontext",
-             "kitti05": "scancontext", "reverse": "scancontext"}  # "baseline" per dataset
+             "kitti05": "scancontext", "reverse": "scancontext",
+             "panorama-reverse": "vlad", "panorama-kitti00": "vlad"}  # "baseline" per dataset
 KITTI = ROOT.parent / "shared" / "data" / "kitti_trajectories"
 # beside the defaults (polar backbone, candidates from the learned and the training-free space): the
 # PointNetVLAD backbone with learned candidates only (the pipeline before issue 13), the polar backbone with
@@ -49,24 +50,27 @@ def dataset(spec: str) -> Path | None:
         if not link.exists():
             link.symlink_to(CARMEN)  # read in place, never copied
         return folder
-    if kind in ("kitti00", "kitti05", "reverse"):
+    if kind in ("kitti00", "kitti05", "reverse", "panorama-reverse", "panorama-kitti00"):
         return route_drive(kind, int(size))
     return simulated(int(size), kind)
 
 
 def route_drive(kind: str, n: int, seed: int = 0) -> Path | None:
-    """A simulated drive along a real KITTI trajectory, or the out-and-back reverse case (written once)."""
+    """A simulated drive along a real KITTI trajectory, or the out-and-back reverse case (written once);
+    "panorama-" cases are the same drives seen by a panorama camera, the light changing between visits."""
     from stages.sim.dataset import simulate_route_dataset
 
     data = ROOT / "runs" / "bench-data" / f"{kind}-{n}-seed{seed}"
     if (data / "done").is_file():
         return data
-    trajectory = KITTI / f"{kind[5:]}.txt" if kind.startswith("kitti") else None
+    modality, route = ("panorama", kind[9:]) if kind.startswith("panorama-") else ("lidar", kind)
+    trajectory = KITTI / f"{route[5:]}.txt" if route.startswith("kitti") else None
     if trajectory is not None and not trajectory.is_file():
         return None
     if data.exists():
         shutil.rmtree(data)
-    simulate_route_dataset(data, "kitti" if trajectory else "reverse", n, seed, trajectory=trajectory)
+    simulate_route_dataset(data, "kitti" if trajectory else "reverse", n, seed, trajectory=trajectory,
+                           modality=modality)
     (data / "done").write_text("")
     return data
 
@@ -93,7 +97,6 @@ def main() -> None:
     parser.add_argument("--extra", nargs="*", default=None, help="labels of the extra rows to run (default: all)")
     args = parser.parse_args()
     previous = RESULTS / "quality.json"
-    tables = json.loads(previous.read_text())["tables"] if previous.is_file() else {}  # other datasets/variants kept
     for spec in args.datasets:
         data = dataset(spec)
         if data is None:
@@ -116,10 +119,13 @@ def main() -> None:
                              log=run_dir.with_suffix(".log"))
             rows.append(row(run_dir, name, timing))
             print(spec, rows[-1], flush=True)
+            # after each run, read anew (another sweep may have written since) and keep the other rows: a
+            # cut-short sweep keeps what it measured
+            tables = json.loads(previous.read_text())["tables"] if previous.is_file() else {}
             done = {r["variant"]: r for r in tables.get(spec, [])}
             done[name] = rows[-1]
             tables[spec] = [done[v] for v in order if v in done]
-            save("quality", {"tables": tables})  # after each run: a cut-short sweep keeps what it measured
+            save("quality", {"tables": tables})
     print(RESULTS / "quality.json")
 
 

@@ -227,3 +227,39 @@ def test_panorama_is_textured_enough_for_orb(town):
     # different places look different
     other = sim_render.render_panorama(world, poses[10], 128, 512)
     assert np.mean(np.abs(img.astype(int) - other.astype(int))) > 10
+
+
+# --- panoramas under changing light (issue 13 item 3) -------------------------------------------------
+
+
+def test_lighting_changes_exposure_white_balance_and_casts_shadows(town):
+    world, poses = town
+    pose = poses[10]
+    flat = sim_render.Lighting(shadows=False)
+    base = sim_render.render_panorama(world, pose, 64, 256, lighting=flat).astype(np.float64)
+    dim = sim_render.render_panorama(world, pose, 64, 256, lighting=sim_render.Lighting(exposure=0.5, shadows=False))
+    assert abs(dim.mean() - 0.5 * base.mean()) < 1.0  # a gain on the linear image (rounding aside)
+    warm = sim_render.render_panorama(world, pose, 64, 256,
+                                      lighting=sim_render.Lighting(white_balance=(1.1, 1.0, 0.8), shadows=False))
+    assert warm[..., 0].mean() > base[..., 0].mean() and warm[..., 2].mean() < base[..., 2].mean()
+    low_sun = sim_render.Lighting(sun_elevation_rad=math.radians(20), shadows=True)
+    lit = sim_render.render_panorama(world, pose, 64, 256, lighting=sim_render.Lighting(
+        sun_elevation_rad=math.radians(20), shadows=False)).astype(np.int64)
+    shaded = sim_render.render_panorama(world, pose, 64, 256, lighting=low_sun).astype(np.int64)
+    assert (shaded <= lit).all()  # a shadow only takes the direct light away
+    assert (shaded.sum(axis=2) < lit.sum(axis=2)).mean() > 0.05  # and a low sun casts plenty of them
+
+
+def test_panorama_route_dataset_changes_light_between_blocks(tmp_path):
+    out = sim_dataset.simulate_route_dataset(tmp_path / "d", "reverse", 130, 0, modality="panorama",
+                                             panorama_height=16, panorama_width=64)
+    meta = tomllib.loads((out / "dataset.toml").read_text())
+    assert meta["dataset"]["modality"] == "panorama" and meta["sensor"]["lighting_changes_every_frames"] == 120
+    images = sorted((out / "images").glob("*.png"))
+    assert len(images) == 130 and _read_poses(out / "poses.txt").shape == (130, 4, 4)
+    import cv2
+
+    means = [cv2.imread(str(images[i])).reshape(-1, 3).mean(axis=0) for i in (100, 118, 121, 128)]
+    within = np.abs(means[0] - means[1]).sum()  # consecutive frames of one block: same light
+    across = np.abs(means[2] - means[1]).sum()  # the next block's light
+    assert across > 3 * within, (within, across)

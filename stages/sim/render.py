@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -12,6 +13,33 @@ from stages.sim.world import (P_BANDS, P_BARK, P_BRICKS, P_CAR, P_FOLIAGE, P_GLA
 
 _SUN = np.array([0.45, 0.3, 0.84]) / np.linalg.norm([0.45, 0.3, 0.84])
 _HAZE = np.array([0.78, 0.83, 0.9])
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """What changes in a panorama between visits of the same street besides the objects: the sun (and the
+    shadows it casts), the camera's exposure and its white balance. None in render_panorama = the fixed
+    light of the plain simulator (no shadows)."""
+
+    sun_azimuth_rad: float = math.atan2(0.3, 0.45)
+    sun_elevation_rad: float = math.asin(0.84 / math.sqrt(0.45 ** 2 + 0.3 ** 2 + 0.84 ** 2))
+    exposure: float = 1.0  # gain on the linear image
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-channel gain (R, G, B)
+    shadows: bool = True
+
+    @property
+    def sun(self) -> np.ndarray:
+        ce = math.cos(self.sun_elevation_rad)
+        return np.array([ce * math.cos(self.sun_azimuth_rad), ce * math.sin(self.sun_azimuth_rad),
+                         math.sin(self.sun_elevation_rad)])
+
+
+def random_lighting(rng: np.random.Generator) -> Lighting:
+    """A visit's light: sun anywhere in azimuth, 15-65 deg high; exposure 0.6-1.5x; white balance +-12 %."""
+    return Lighting(sun_azimuth_rad=float(rng.uniform(-math.pi, math.pi)),
+                    sun_elevation_rad=math.radians(float(rng.uniform(15.0, 65.0))),
+                    exposure=float(np.exp(rng.uniform(math.log(0.6), math.log(1.5)))),
+                    white_balance=tuple(float(v) for v in rng.uniform(0.88, 1.12, 3)), shadows=True)
 
 # ---------------------------------------------------------------------------------------------------
 # Deterministic hash noise (integer lattice -> [0, 1)); world-anchored so a yawed sensor sees the same texture
@@ -180,6 +208,16 @@ def _cast(world: World, origin: np.ndarray, dirs_world: np.ndarray) -> dict:
     return {k: ans[k].numpy() for k in ("t_hit", "primitive_ids", "primitive_normals")}
 
 
+def _cast_from(world: World, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """(K,) bool: does a ray from each origin along one direction hit anything?"""
+    import open3d as o3d
+
+    rays = np.empty((origins.shape[0], 6), dtype=np.float32)
+    rays[:, :3] = origins
+    rays[:, 3:] = direction
+    return np.isfinite(world.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+
+
 # ---------------------------------------------------------------------------------------------------
 # Sensors
 
@@ -263,11 +301,13 @@ def render_lidar(world: World, pose4x4, *, beams: int = 32, azimuth_steps: int =
 
 
 def render_panorama(world: World, pose4x4, height: int = 128, width: int = 512,
-                    vertical_fov_deg: float = 180.0) -> np.ndarray:
+                    vertical_fov_deg: float = 180.0, lighting: Lighting | None = None) -> np.ndarray:
     """Equirectangular RGB panorama (height, width, 3) uint8 from the sensor pose.
 
     Column u looks at azimuth pi - 2*pi*(u+0.5)/W (u = W/2 forward, azimuth to the left); row v at
-    elevation (0.5 - (v+0.5)/H) * vertical_fov. Lambert shading, distance haze, a sky gradient."""
+    elevation (0.5 - (v+0.5)/H) * vertical_fov. Lambert shading, distance haze, a sky gradient; with
+    `lighting`, that sun (cast shadows by a second ray from each hit towards it), exposure and white
+    balance."""
     pose = _check_pose(pose4x4)
     height, width = int(height), int(width)
     if height < 2 or width < 4:
@@ -293,8 +333,17 @@ def render_panorama(world: World, pose4x4, height: int = 128, width: int = 512,
         obj = world.triangle_object[hit["primitive_ids"][idx]]
         p = origin + dv * t[idx, None]
         albedo = _albedo(world, obj, p, normals)
-        shade = 0.34 + 0.1 * normals[:, 2] + 0.6 * np.clip(np.einsum("nj,j->n", normals, _SUN), 0.0, None)
+        sun = _SUN if lighting is None else lighting.sun
+        direct = np.clip(np.einsum("nj,j->n", normals, sun), 0.0, None)
+        if lighting is not None and lighting.shadows:
+            lit = np.flatnonzero(direct > 0)
+            if lit.size:  # a hit whose ray towards the sun hits something lies in shadow
+                blocked = _cast_from(world, p[lit] + normals[lit] * 0.05, sun)
+                direct[lit[blocked]] = 0.0
+        shade = 0.34 + 0.1 * normals[:, 2] + 0.6 * direct
         haze = (1.0 - np.exp(-t[idx] / 260.0))[:, None]
         color[idx] = (albedo * shade[:, None]) * (1 - haze) + _HAZE * haze
+    if lighting is not None:
+        color = color * lighting.exposure * np.asarray(lighting.white_balance)
     img = np.clip(np.rint(color * 255.0), 0, 255).astype(np.uint8)
     return img.reshape(height, width, 3)
