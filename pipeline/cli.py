@@ -1,6 +1,7 @@
 """The `tfvpr-pipeline` command line (typer). Heavy libraries load inside the commands that need them."""
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import os
@@ -29,6 +30,29 @@ def _setup_logging(quiet: bool) -> None:
     logger.propagate = False
 
 
+def _ignore_further_ctrl_c() -> None:
+    """The run has stopped and kept what it finished; another Ctrl-C now (while workers stop, or while the
+    interpreter shuts down, when Python has put SIGINT back to its default action) would end the process
+    as killed by SIGINT instead of with 130."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _exit_interrupted() -> None:
+    """End an interrupted run with status 130 now. The run has unwound (lock released, finished entries
+    kept) and said so; what is left is interpreter shutdown, which still ended the process as killed by
+    SIGINT (-2 to the parent) in about one Ctrl-C test in five, even with SIGINT ignored by then (cause
+    not pinned down; not seen under strace). Skipping the shutdown skips atexit hooks: the stages' pools
+    and clusters are closed by the run itself before this point."""
+    _ignore_further_ctrl_c()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(130)
+
+
 def friendly(fn):
     """Bad input ends in one line on stderr and exit 2 (3 for a held lock); no traceback."""
     @functools.wraps(fn)
@@ -39,6 +63,7 @@ def friendly(fn):
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(exc.exit_code)
         except KeyboardInterrupt:
+            _ignore_further_ctrl_c()
             typer.echo("interrupted: finished stages and shards are kept; rerun the same command to resume",
                        err=True)
             raise typer.Exit(130)
@@ -230,10 +255,12 @@ def entry() -> None:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         app()
-    except KeyboardInterrupt:
-        # a second interrupt during the first one's clean-up (workers stopping, the lock released) must not
-        # end the process as killed by SIGINT: the run has already said what it kept
-        raise SystemExit(130) from None
+    except SystemExit as exc:
+        if exc.code == 130:
+            _exit_interrupted()
+        raise
+    except KeyboardInterrupt:  # a second interrupt during the first one's clean-up
+        _exit_interrupted()
 
 
 if __name__ == "__main__":
