@@ -143,6 +143,62 @@ def pipeline_run(runs: Path, log: str):
             (v["src"].to_numpy(), v["dst"].to_numpy(), rel))
 
 
+def run_ground_truth(run_dir: Path) -> np.ndarray:
+    """(N, 4, 4) corrected poses of the run's own frames (export/frames.parquet), relative to the first."""
+    import pyarrow.parquet as pq
+
+    frames = pq.read_table(run_dir / "export" / "frames.parquet")
+    xyt = np.stack([frames[c].to_numpy(zero_copy_only=False) for c in ("gt_x", "gt_y", "gt_yaw")], axis=1)
+    return relative_to_first(to_poses(xyt))
+
+
+def registration_odometry(checks, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The chained registrations of calibrate's temporal checks (poses, frames without a usable edge)."""
+    rel = np.array(checks["relative_pose"].to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    return chain_odometry(n, checks["src"].to_numpy(), checks["dst"].to_numpy(), rel,
+                          checks["ok"].to_numpy(zero_copy_only=False))
+
+
+def thinned_run_rows(log: str, runs: Path, gt: np.ndarray, checks, verified, noise: Noise,
+                     methods: list[str]) -> list[dict]:
+    """Rows of a run whose frames are a thinned subset of the log: its verified closures against its own
+    frames' corrected poses, with the chained registrations and with drifted odometry made from those poses
+    (the log's own odometry equals them in these corrected logs)."""
+    rng = np.random.default_rng(0)
+    sources, weak = {"drifted": relative_to_first(drifted_odometry(gt, rng, 0.05))}, {}
+    if checks is not None:
+        poses, gaps = registration_odometry(checks, len(gt))
+        sources[f"registrations@{runs.name}"], weak[f"registrations@{runs.name}"] = poses, gaps[1:]
+    return closure_rows(log, gt, sources, weak, {f"pipeline@{runs.name}": verified}, noise, methods,
+                        {"odom_equals_corrected": None, "thinned_run": True})
+
+
+def closure_rows(log: str, gt: np.ndarray, sources: dict, weak: dict, closure_sets: dict, noise: Noise,
+                 methods: list[str], extra: dict) -> list[dict]:
+    """One row per odometry source x closure set x method: the check's kept closures scored against gt."""
+    rows = []
+    for sname, odo in sources.items():
+        ate_odo = ate_rigid(odo, gt)
+        for cname, (src, dst, rel) in closure_sets.items():
+            correct = correct_mask(gt, src, dst, rel)
+            correct_1m = correct_mask(gt, src, dst, rel, max_deg=180.0)
+            for method in methods:
+                t0 = time.perf_counter()
+                res = check_closures(odo, src, dst, rel, noise=noise, dof=3, method=method,
+                                     weak_steps=weak.get(sname))
+                seconds = time.perf_counter() - t0
+                rows.append({"log": log, "frames": len(gt), "odometry": sname, "closures_set": cname,
+                             "method": method, **score(res.consistent, correct),
+                             **{f"{k}_1m_only": v for k, v in score(res.consistent, correct_1m).items()
+                                if k in ("correct", "accepted_correct_share", "correct_rejected_share")},
+                             "ate_odometry_m": round(ate_odo, 3),
+                             "ate_optimised_m": round(ate_rigid(res.poses, gt), 3), "seconds": round(seconds, 3),
+                             **extra,
+                             "frames_without_registration": int(weak[sname].sum()) if sname in weak else None})
+                print(json.dumps(rows[-1]))
+    return rows
+
+
 def _entry(run_dir: Path, stage: str, last_epoch: bool = False) -> Path:
     entries = [p.parent for p in (run_dir / "cache" / stage).glob("*/manifest.json")]
     if last_epoch:
@@ -212,37 +268,19 @@ def main() -> None:
             if run is None:
                 continue
             checks, verified = run
+            run_gt = run_ground_truth(runs / log)
+            if len(run_gt) != len(gt):  # ingest thinned the log (ingest.min_spacing): its frames are not the
+                rows += thinned_run_rows(log, runs, run_gt, checks, verified, noise, args.methods)  # log's lines
+                continue
             if checks is not None:
-                rel = np.array(checks["relative_pose"].to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-                poses, gaps = chain_odometry(len(gt), checks["src"].to_numpy(), checks["dst"].to_numpy(), rel,
-                                             checks["ok"].to_numpy(zero_copy_only=False))
+                poses, gaps = registration_odometry(checks, len(gt))
                 sources[f"registrations@{runs.name}"] = poses
                 weak[f"registrations@{runs.name}"] = gaps[1:]
                 print(f"{log}: registrations@{runs.name}: {int(gaps.sum())} frames without a usable edge")
             closure_sets[f"pipeline@{runs.name}"] = verified
         equal = bool(np.allclose(corrected, odom))
-        for sname, odo in sources.items():
-            if args.sources and sname not in args.sources:
-                continue
-            ate_odo = ate_rigid(odo, gt)
-            for cname, (src, dst, rel) in closure_sets.items():
-                correct = correct_mask(gt, src, dst, rel)
-                correct_1m = correct_mask(gt, src, dst, rel, max_deg=180.0)
-                for method in args.methods:
-                    t0 = time.perf_counter()
-                    res = check_closures(odo, src, dst, rel, noise=noise, dof=3, method=method,
-                                         weak_steps=weak.get(sname))
-                    seconds = time.perf_counter() - t0
-                    row = {"log": log, "frames": len(gt), "odometry": sname, "closures_set": cname, "method": method,
-                           **score(res.consistent, correct),
-                           **{f"{k}_1m_only": v for k, v in score(res.consistent, correct_1m).items()
-                              if k in ("correct", "accepted_correct_share", "correct_rejected_share")},
-                           "ate_odometry_m": round(ate_odo, 3),
-                           "ate_optimised_m": round(ate_rigid(res.poses, gt), 3), "seconds": round(seconds, 3),
-                           "odom_equals_corrected": equal,
-                           "frames_without_registration": int(weak[sname].sum()) if sname in weak else None}
-                    rows.append(row)
-                    print(json.dumps(row))
+        chosen = {k: v for k, v in sources.items() if not args.sources or k in args.sources}
+        rows += closure_rows(log, gt, chosen, weak, closure_sets, noise, args.methods, {"odom_equals_corrected": equal})
     timings = []
     for run_dir in args.stage_runs:
         timings.append(stage_timing(run_dir))
