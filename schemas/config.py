@@ -97,6 +97,9 @@ class NetConfig(Section):
                            "by 2 ** (len(bev_widths) - 1))")
     bev_radius: float = Field(40.0, gt=0, description="metres; bev backbone input: returns within this range, the "
                               "image spans +- this (cell = 2 radius / bev_cells)")
+    bev_shift_m: float = Field(3.0, ge=0, description="metres; bev backbone, with train.augment: each image also "
+                               "steps by up to this far in a random direction (revisits on the other lane are 2-4 m "
+                               "across); 0 = turns only")
     yaw_orbit: int = Field(1, ge=1, le=16, description="pointnetvlad: K > 1 pools the cloud turned by 360/K degree "
                            "steps as one point set (yaw invariance built in; K = 4 trains about 7x slower); 1 = plain "
                            "PointNetVLAD")

@@ -96,6 +96,21 @@ def test_turn_images_matches_rot90_at_quarter_turns():
     assert torch.allclose(turned[1], torch.rot90(images[1], 2, dims=(1, 2)), atol=1e-5)
 
 
+def test_turn_images_shift_moves_the_content_after_the_turn():
+    images = torch.zeros(2, 1, 8, 8)
+    images[:, 0, 4, 4] = 1.0  # row = y, column = x
+    half_width = 4  # cells: a shift of 0.25 is one cell
+    moved = turn_images(images, torch.tensor([0.0, np.pi / 2], dtype=torch.float32),
+                        torch.tensor([[0.25, 0.0], [0.0, -0.5]], dtype=torch.float32))
+    assert (moved[0, 0] > 0.5).nonzero().tolist() == [[4, 4 + round(0.25 * half_width)]]
+    turned = torch.rot90(images[1, 0], 1)
+    turned_at = [tuple(p) for p in (turn_images(images[1:], torch.tensor([np.pi / 2]))[0, 0] > 0.5).nonzero().tolist()]
+    assert turned_at in ([tuple(p) for p in (turned > 0.5).nonzero().tolist()],
+                         [tuple(p) for p in (torch.rot90(images[1, 0], -1) > 0.5).nonzero().tolist()])
+    row, col = turned_at[0]
+    assert (moved[1, 0] > 0.5).nonzero().tolist() == [[row - 2, col]]
+
+
 def test_bev_backbone_checks_its_image_shape():
     from schemas.errors import PipelineError
 

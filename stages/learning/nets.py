@@ -410,12 +410,16 @@ def roll_fraction(images: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     return base * (1 - frac) + roll_azimuth(base, torch.ones_like(whole).long()) * frac
 
 
-def turn_images(images: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+def turn_images(images: torch.Tensor, angle: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
     """Turn square images (B, C, H, W) about their centre by `angle` (B,) radians, bilinearly, zeros outside:
-    a BEV image of the sensor turned by that angle (up to resampling)."""
+    a BEV image of the sensor turned by that angle (up to resampling); `shift` (B, 2) then moves the content
+    by that fraction of the half-width along (x, y): the sensor moved sideways (without the other occlusions
+    a real step gives)."""
     cos, sin = torch.cos(angle).to(images.dtype), torch.sin(angle).to(images.dtype)
-    zero = torch.zeros_like(cos)
-    theta = torch.stack([torch.stack([cos, -sin, zero], 1), torch.stack([sin, cos, zero], 1)], 1)
+    dx, dy = (torch.zeros_like(cos), torch.zeros_like(cos)) if shift is None else shift.to(images.dtype).unbind(1)
+    # affine_grid maps output to input coordinates (A p + t): content moves by +shift with t = -A shift
+    tx, ty = -(cos * dx - sin * dy), -(sin * dx + cos * dy)
+    theta = torch.stack([torch.stack([cos, -sin, tx], 1), torch.stack([sin, cos, ty], 1)], 1)
     grid = F.affine_grid(theta, list(images.shape), align_corners=False)
     return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 

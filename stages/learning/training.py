@@ -150,11 +150,16 @@ def _to_tensor(batch: np.ndarray, device: str) -> torch.Tensor:
     return torch.from_numpy(np.array(batch, dtype=np.float32)).to(device)  # a writable copy of the memmap rows
 
 
-def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator, backbone: str = "") -> torch.Tensor:
+def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator, backbone: str = "",
+             bev_shift: float = 0.0) -> torch.Tensor:
     count = frames.shape[0]
-    if backbone == "bev":  # BEV images: a turn by any angle (the network is exact at quarter turns only)
+    if backbone == "bev":  # BEV images: a turn by any angle (the network is exact at quarter turns only), and a
+        # step of up to bev_shift (fraction of the half-width) in any direction: the other lane of a road
         angle = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, size=count).astype(np.float32))
-        return turn_images(frames, angle.to(frames.device))
+        way = rng.uniform(0.0, 2.0 * math.pi, size=count)
+        step = bev_shift * np.sqrt(rng.uniform(0.0, 1.0, size=count))  # uniform over the disc
+        shift = torch.from_numpy(np.stack([step * np.cos(way), step * np.sin(way)], 1).astype(np.float32))
+        return turn_images(frames, angle.to(frames.device), shift.to(frames.device))
     if frames.ndim == 4 and modality == "lidar":  # polar images: a turn by any fraction of the sectors
         shift = torch.from_numpy(rng.uniform(0.0, frames.shape[-1], size=count).astype(np.float32))
         return roll_fraction(frames, shift.to(frames.device))
@@ -178,13 +183,14 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
                 pos_indptr: np.ndarray, pos_indices: np.ndarray, nonneg_indptr: np.ndarray,
                 nonneg_indices: np.ndarray, *, modality: str, queries_per_batch: int, positives_per_query: int,
                 negatives_per_query: int, margin: float, augment: bool, seed: int, device: str = "cpu",
-                progress: Callable | None = None) -> dict[str, Any]:
+                progress: Callable | None = None, bev_shift: float = 0.0) -> dict[str, Any]:
     """One pass over every frame that has a positive, as a query, in a seeded random order.
 
     inputs (N, P, 3) lidar or (N, 3, H, W) panorama float32, possibly an np.memmap (read batch by batch).
     Positives of i: pos_indices[pos_indptr[i]:pos_indptr[i+1]]; nonneg likewise (temporal exclusion zone
     plus positives); a valid negative of i is any other frame not in nonneg(i). Per batch the unique frames
-    are embedded in one forward and the tuples index that embedding."""
+    are embedded in one forward and the tuples index that embedding. bev_shift: with augment, BEV images also
+    step by up to this fraction of their half-width."""
     started = time.perf_counter()
     _frame_shape(modality, inputs)
     n_frames = int(inputs.shape[0])
@@ -224,7 +230,7 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
 
         frames = _to_tensor(inputs[unique], device)
         if augment:
-            frames = _augment(frames, modality, rng, backbone_of(model))
+            frames = _augment(frames, modality, rng, backbone_of(model), bev_shift)
         embedding = model(frames)
         frames_embedded += len(unique)
 
