@@ -3,7 +3,11 @@
 For each log in ../shared/data/carmen/ (read in place): seeded pair sets from the corrected poses.
   true  = at most 1 m apart and more than 50 frames apart,
   false = at least 5 m apart,
-both drawn evenly over heading-difference bins of 0-180 degrees (issue 14). Each pair is scored by a check;
+both drawn evenly over heading-difference bins of 0-180 degrees (issue 14), and
+  hard false = at least 5 m and more than 50 frames apart, among the 2 % of such pairs nearest in Scan Context
+           ring-key distance: the look-alike places retrieval proposes (a full run's candidates are mostly
+           these; random false pairs are far easier).
+Each pair is scored by a check;
 per log: ROC AUC of the score, share of true / false pairs accepted at the check's default threshold, share
 of accepted true pairs whose relative pose is within 0.3 m and 3 degrees of the ground truth, share
 unscorable (the check could not score the pair), pairs/s of the pair checks (per-frame preparation, which
@@ -91,6 +95,29 @@ def make_pairs(poses: np.ndarray, seed: int = SEED, count: int = PAIRS_PER_SET) 
     f = _stratified(pool_f, heading[pool_f], count, rng)
     pairs = np.concatenate([np.stack([a[t], b[t]], 1), np.stack([a[f], b[f]], 1)])
     return pairs, np.r_[np.ones(len(t), bool), np.zeros(len(f), bool)]
+
+
+HARD_SHARE = 0.02  # hard false pairs: from this share of the far pairs nearest in ring-key distance
+
+
+def make_hard_false(points, poses: np.ndarray, seed: int = SEED, count: int = PAIRS_PER_SET) -> np.ndarray:
+    """(P, 2) false pairs (>= FALSE_MIN_M apart, > MIN_GAP_FRAMES apart) that look alike to Scan Context's
+    rotation-invariant ring key, seeded."""
+    from schemas.config import IngestConfig
+    from stages.geometry.scancontext import ring_key, scan_context
+
+    ing = IngestConfig()
+    keys = np.stack([ring_key(scan_context(np.asarray(p), ing.sc_rings, ing.sc_sectors, ing.max_range))
+                     for p in points]).astype(np.float64)
+    xy = poses[:, :2, 3]
+    a, b = np.triu_indices(len(poses), k=MIN_GAP_FRAMES + 1)
+    far = np.linalg.norm(xy[a] - xy[b], axis=1) >= FALSE_MIN_M
+    a, b = a[far], b[far]
+    dist = np.concatenate([np.linalg.norm(keys[a[k:k + 500_000]] - keys[b[k:k + 500_000]], axis=1)
+                           for k in range(0, len(a), 500_000)])
+    near = np.argsort(dist, kind="stable")[:max(count, int(HARD_SHARE * len(dist)))]
+    pick = np.sort(np.random.default_rng(seed + 2).choice(near, min(count, len(near)), replace=False))
+    return np.stack([a[pick], b[pick]], 1)
 
 
 def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
@@ -280,6 +307,16 @@ def _corr_query(state, i: int):
     return state["fields"][key]
 
 
+def _value(res: dict, key: str) -> float:
+    """A check result's score: likelihood, score (share within inlier_distance) or margin = likelihood minus
+    the likelihood at the best other pose (what verify scores under the null rule, paircheck2d.submap_score)."""
+    if not res["ok"]:
+        return 0.0
+    if key == "margin":
+        return res["likelihood"] - res.get("second_likelihood", 0.0)
+    return res[key]
+
+
 def _corr_chunk(args) -> list[dict]:
     """Pairs (a, b): b's scan searched against a's submap (mirror: b's scan mirrored, the null)."""
     from stages.geometry import correlative as co
@@ -299,6 +336,7 @@ def _corr_chunk(args) -> list[dict]:
             other = co.match(back, _corr_field(state, b), state["p"])
             for key in ("score", "likelihood"):
                 res[key] = min(res[key], other[key]) if other["ok"] else 0.0
+            res["second_likelihood"] = max(res.get("second_likelihood", 0.0), other.get("second_likelihood", 0.0))
         res["transform"] = co.to_4x4(res["pose"])
         out.append(res)
     return out
@@ -307,7 +345,7 @@ def _corr_chunk(args) -> list[dict]:
 def check_correlative(points, poses, pairs, workers: int, null: str | None = None,
                       false_accept_rate: float | None = None, link_min: float | None = None,
                       radius: float | None = None, max_frames: int | None = None, null_pairs: int | None = None,
-                      score_key: str = "likelihood", query: str = "submap", params: dict | None = None,
+                      score_key: str = "margin", query: str = "submap", params: dict | None = None,
                       symmetric: bool = False) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
@@ -353,10 +391,10 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
             _corr_query(state, i)
         null_in = np.concatenate([sample, np.zeros((len(sample), 1), np.int64)], axis=1)
     null_res = _run_chunks(_corr_chunk, state, null_in, workers)
-    null_scores = np.array([r[score_key] if r["ok"] else 0.0 for r in null_res])
+    null_scores = np.array([_value(r, score_key) for r in null_res])
     threshold = float(np.quantile(null_scores, 1.0 - false_accept_rate)) if len(null_scores) else float("inf")
     ok = np.array([r["ok"] for r in res])
-    score = np.array([r[score_key] if r["ok"] else 0.0 for r in res])
+    score = np.array([_value(r, score_key) for r in res])
     accepted = ok & (score > threshold)
     reasons = {}
     for r in res:
@@ -379,15 +417,21 @@ CHECKS = {"icp": check_icp, "icp_fine": lambda *a, **k: check_icp(*a, derived=Tr
 
 def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict:
     pairs, label = make_pairs(poses)
+    hard = make_hard_false(points, poses)
+    kind = np.r_[np.where(label, "true", "false"), np.full(len(hard), "hard")]
+    pairs, label = np.concatenate([pairs, hard]), np.r_[label, np.zeros(len(hard), bool)]
     res = CHECKS[name](points, poses, pairs, workers, **kwargs)
     t_err, r_err = pose_errors(poses, pairs, res["transform"])
     acc_true = res["accepted"] & label
     pose_ok = (t_err <= POSE_OK_M) & (r_err <= POSE_OK_DEG)
     row = {
         "log": log, "check": name, "frames": len(points), "true_pairs": int(label.sum()),
-        "false_pairs": int((~label).sum()), "roc_auc": round(roc_auc(res["score"], label), 4),
+        "false_pairs": int((kind == "false").sum()), "hard_false_pairs": int((kind == "hard").sum()),
+        "roc_auc": round(roc_auc(res["score"][kind != "hard"], label[kind != "hard"]), 4),
+        "roc_auc_hard": round(roc_auc(res["score"][kind != "false"], label[kind != "false"]), 4),
         "true_accepted": round(float(res["accepted"][label].mean()), 4),
-        "false_accepted": round(float(res["accepted"][~label].mean()), 4),
+        "false_accepted": round(float(res["accepted"][kind == "false"].mean()), 4),
+        "hard_false_accepted": round(float(res["accepted"][kind == "hard"].mean()), 4),
         "accepted_true_pose_ok": (round(float(pose_ok[acc_true].mean()), 4) if acc_true.any() else None),
         "true_pose_ok_all": round(float(pose_ok[label].mean()), 4),
         "unscorable": round(float((~res["ok"]).mean()), 4),
@@ -408,6 +452,8 @@ def main(argv=None) -> None:
     parser.add_argument("--null", default=None, help="correlative: empirical null (mirror | far | mirror-bench; "
                         "default verify.null)")
     parser.add_argument("--far", type=float, default=None, help="correlative: false_accept_rate (default verify's)")
+    parser.add_argument("--score", default=None, help="correlative: likelihood | margin (default margin, as "
+                        "verify scores under the null rule)")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
     args = parser.parse_args(argv)
     if not DATA.is_dir():
@@ -420,7 +466,8 @@ def main(argv=None) -> None:
     for log in args.logs.split(","):
         points, poses = parse_log(DATA / f"{log}-corrected.log.gz")
         for name in args.checks.split(","):
-            kwargs = {"null": args.null, "false_accept_rate": args.far} if name == "correlative" else {}
+            kwargs = ({"null": args.null, "false_accept_rate": args.far, **({"score_key": args.score} if args.score
+                                                                          else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag
             rows = [r for r in rows if not (r["log"] == log and r["check"] == row["check"])] + [row]

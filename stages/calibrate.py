@@ -14,7 +14,7 @@ from stages.learning.labels import load_labels
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
 from stages.geometry.paircheck2d import calibrate_planar, failure_warning, reason_counts, uses_correlative
 
-VERSION = 3  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null
+VERSION = 4  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin
 SECTIONS = ("verify",)
 
 RULES = {"min": np.min, "mean": np.mean, "median": np.median, "max": np.max}

@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
 from stages.geometry.paircheck2d import PlanarStore, failure_warning, reason_counts, uses_correlative
 
-VERSION = 2  # 2: 2D laser scans checked by the correlative matcher against submaps
+VERSION = 3  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 

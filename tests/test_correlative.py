@@ -147,6 +147,30 @@ def test_correlative_match_recovers_a_pose_from_any_heading(world, dx, dy, dyaw)
     assert mirror["likelihood"] < res["likelihood"] - 0.1  # the clutter is not mirror-symmetric
 
 
+def test_a_corridor_fits_at_other_poses_a_cluttered_place_at_one(world):
+    """second_likelihood: the best search result farther than mode_distance / mode_angle_deg from the found
+    pose. Bare parallel walls fit a scan slid along them about as well as at the true pose (small margin);
+    the building's clutter fits at one pose only."""
+    walls, _, scans = world
+    p = _params(scans)
+    assert p.mode_distance == pytest.approx(co.MODE_SIGMAS * p.sigma)
+    x, y, yaw = 9.0, 2.0, 0.3
+    ref = np.concatenate([transform_xy(se2(0, 0, k * math.pi / 2),
+                                       scan_points(ray_cast(x, y, yaw + k * math.pi / 2, walls))[:, :2])
+                          for k in range(4)])
+    place = co.match(co.prepare_query(scan_points(ray_cast(x + 0.5, y, yaw, walls))[:, :2], p),
+                     co.likelihood_field(ref, p), p)
+    corridor_walls = np.array([(-30.0, -1.2, 30.0, -1.2), (-30.0, 1.2, 30.0, 1.2)])
+    corridor = np.concatenate([transform_xy(se2(0, 0, k * math.pi), scan_points(ray_cast(0, 0, k * math.pi,
+                                                                                         corridor_walls))[:, :2])
+                               for k in range(2)])
+    slid = co.match(co.prepare_query(scan_points(ray_cast(0.5, 0.2, 0.0, corridor_walls))[:, :2], p),
+                    co.likelihood_field(corridor, p), p)
+    assert place["ok"] and slid["ok"] and slid["likelihood"] > 0.8
+    place_margin, corridor_margin = (r["likelihood"] - r["second_likelihood"] for r in (place, slid))
+    assert corridor_margin < 0.05 and place_margin > corridor_margin + 0.1, (place_margin, corridor_margin)
+
+
 def test_too_few_points_is_a_reason_not_a_crash(world):
     p = _params(world[2])
     res = co.match(co.prepare_query(np.zeros((3, 2)), p), co.likelihood_field(np.zeros((0, 2)), p), p)
@@ -227,9 +251,11 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     gt = np.stack([se2_inv(se2(*poses[a])) @ se2(*poses[b]) for a, b in pairs])
     pose_ok = np.hypot(rel[:, 0, 3] - gt[:, 0, 2], rel[:, 1, 3] - gt[:, 1, 2]) < 0.3
     assert pose_ok[is_true].mean() >= 0.8  # the matcher finds the opposite-heading revisits
-    # the mirror null of this rather symmetric ring of corridors sets a strict threshold: a share of the
-    # revisits passes, hardly any far pair does, and every accepted revisit carries the right pose
-    assert accepted[is_true].mean() >= 0.3 and accepted[~is_true].mean() <= 0.05
+    # the mirror null of this rather symmetric ring of corridors sets a strict threshold, and the margin score
+    # rejects the revisits whose corridor also fits slid along itself: a share of the revisits passes (0.23
+    # here; 0.3 or more on likelihood alone), hardly any far pair does, and every accepted revisit carries
+    # the right pose
+    assert accepted[is_true].mean() >= 0.2 and accepted[~is_true].mean() <= 0.05
     assert pose_ok[is_true & accepted].all()
     assert (table.threshold.values == table.threshold.values[0]).all()  # one threshold per sequence
 

@@ -7,7 +7,9 @@ scan is searched over the full 360 degrees and a translation window: every rotat
 coarsest level of a max-pooled pyramid (level h = max of the field over 2^h x 2^h cells, an upper bound of
 every translation in the block), the best `beam` candidates are split into their four children level by
 level, and the best few at full resolution are refined by point-to-line ICP. Score = share of the query's
-points within `inlier_distance` of the map after refinement (mean likelihood is returned too).
+points within `inlier_distance` of the map after refinement; the mean likelihood is returned too, and the
+mean likelihood at the best search result of another pose (second_likelihood: how well the scan fits
+elsewhere, high in corridors and symmetric rooms).
 
 Vectorised: one numpy gather per level over all (rotation, translation, point) triples; no per-point loops.
 Poses are 3x3 SE(2) matrices mapping query points into the map's frame.
@@ -18,6 +20,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+
+MODE_SIGMAS = 6.0
 
 
 @dataclass(frozen=True)
@@ -34,6 +39,8 @@ class MatchParams:
     refine: int = 8  # best search results rescored with all points; the best of them is refined by ICP
     icp_iterations: int = 8
     min_points: int = 10
+    mode_distance: float = 1.0  # metres; search results this far from the best pose are another pose ...
+    mode_angle_deg: float = 10.0  # ... and so are those turned this much (second_likelihood)
 
     @property
     def half_extent(self) -> float:
@@ -54,7 +61,10 @@ def params_from_settings(derived: dict, **overrides) -> MatchParams:
     """MatchParams from sensor_settings.derive_settings of a planar sequence."""
     base = {"resolution": derived["grid_resolution"], "sigma": derived["likelihood_sigma"],
             "reach": derived["reach"], "inlier_distance": 2.0 * derived["voxel"],
-            "min_points": derived["min_points"]}
+            "min_points": derived["min_points"],
+            # another pose lies outside the best one's peak: MODE_SIGMAS field widths away (0.8-1.3 m indoors on
+            # the CARMEN logs, 3.6 m on freiburg-campus, whose 0.6 m field makes a 1 m step the peak's shoulder)
+            "mode_distance": MODE_SIGMAS * derived["likelihood_sigma"]}
     base.update(overrides)
     return MatchParams(**base)
 
@@ -133,8 +143,27 @@ def prepare_query(points_xy: np.ndarray, p: MatchParams) -> Query:
     return Query(points=pts, base=(cy * p.cells + cx).astype(np.int32))
 
 
-def _search(query: Query, fld: Field, p: MatchParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(rotation index, tx, ty cells, level-0 score) of the best candidates, best first."""
+def _second_mode(rot: np.ndarray, tx: np.ndarray, ty: np.ndarray, score: np.ndarray, p: MatchParams):
+    """(rotation index, tx, ty) of the best level-0 candidate that is another pose than the best one (farther
+    than mode_distance or mode_angle_deg from it), or None. A corridor or a symmetric room fits a scan at
+    several poses; a place that is recognised fits it at one."""
+    if len(score) < 2:
+        return None
+    best = int(np.argmax(score))
+    steps = len(p.thetas)
+    turn = np.abs(rot - rot[best]) % steps
+    turn = np.minimum(turn, steps - turn) * p.angle_step_deg
+    shift = np.hypot(tx - tx[best], ty - ty[best]) * p.resolution
+    other = np.flatnonzero((turn > p.mode_angle_deg) | (shift > p.mode_distance))
+    if len(other) == 0:
+        return None
+    k = other[np.argmax(score[other])]
+    return int(rot[k]), int(tx[k]), int(ty[k])
+
+
+def _search(query: Query, fld: Field, p: MatchParams):
+    """(rotation index, tx, ty cells, level-0 score) of the best candidates, best first, and the best
+    candidate of another pose (_second_mode)."""
     n, top = p.cells, 2 ** p.levels
     last = int(round(2 * p.window / p.resolution))  # translation cells 0..last
     steps = np.arange(0, last + 1, top)
@@ -145,11 +174,13 @@ def _search(query: Query, fld: Field, p: MatchParams) -> tuple[np.ndarray, np.nd
     for h in range(p.levels, -1, -1):
         flat = fld.levels[h].ravel()
         score = flat[query.base[rot] + (ty * n + tx).astype(np.int32)[:, None]].sum(axis=1)
+        if h == 0:
+            alt = _second_mode(rot, tx, ty, score, p)
         count = p.beam if h else p.refine
         keep = np.argpartition(-score, count)[:count] if len(score) > count else np.arange(len(score))
         rot, tx, ty, score = rot[keep], tx[keep], ty[keep], score[keep]
         if h == 0:
-            return rot, tx, ty, score
+            return rot, tx, ty, score, alt
         half = 2 ** (h - 1)
         dx, dy = np.array([0, half, 0, half]), np.array([0, 0, half, half])
         rot = np.repeat(rot, 4)
@@ -197,6 +228,16 @@ def _field_values(src: np.ndarray, fld: Field, poses: np.ndarray, p: MatchParams
     return np.where(inside, fld.levels[0].ravel()[flat], 0.0)
 
 
+def _seeds(rot: np.ndarray, tx: np.ndarray, ty: np.ndarray, p: MatchParams) -> np.ndarray:
+    """3x3 poses of search results (rotation index, translation cells from (-window, -window))."""
+    theta = p.thetas[rot]
+    seeds = np.zeros((len(rot), 3, 3))
+    seeds[:, 0, 0], seeds[:, 0, 1], seeds[:, 1, 0], seeds[:, 1, 1] = (np.cos(theta), -np.sin(theta),
+                                                                      np.sin(theta), np.cos(theta))
+    seeds[:, 0, 2], seeds[:, 1, 2], seeds[:, 2, 2] = -p.window + tx * p.resolution, -p.window + ty * p.resolution, 1
+    return seeds
+
+
 def _subsample(pts: np.ndarray, count: int) -> np.ndarray:
     return pts[:: max(1, math.ceil(len(pts) / count))]
 
@@ -210,14 +251,11 @@ def match(query: Query, fld: Field, p: MatchParams) -> dict:
     if len(query.points) < p.min_points or fld.size < p.min_points:
         return {"ok": False, "reason": f"too few points (query {len(query.points)}, map {fld.size}, "
                 f"need {p.min_points})", "score": 0.0, "likelihood": 0.0, "pose": np.eye(3), "yaw": 0.0}
-    rot, tx, ty, _ = _search(query, fld, p)
-    theta = p.thetas[rot]
-    seeds = np.zeros((len(rot), 3, 3))
-    seeds[:, 0, 0], seeds[:, 0, 1], seeds[:, 1, 0], seeds[:, 1, 1] = (np.cos(theta), -np.sin(theta),
-                                                                      np.sin(theta), np.cos(theta))
-    seeds[:, 0, 2], seeds[:, 1, 2], seeds[:, 2, 2] = -p.window + tx * p.resolution, -p.window + ty * p.resolution, 1
+    rot, tx, ty, _, alt = _search(query, fld, p)
+    seeds = _seeds(np.asarray(rot), np.asarray(tx), np.asarray(ty), p)
     src = query.points
     best = int(np.argmax(_field_values(src, fld, seeds, p).mean(axis=1)))
+    second = 0.0 if alt is None else float(_field_values(src, fld, _seeds(*map(np.atleast_1d, alt), p), p).mean())
     seed = seeds[best]
     pose = icp_point_to_line(_subsample(src, 256), fld, seed, p.inlier_distance, p.icp_iterations)
     if np.abs(pose[:2, 2]).max() > p.window + 2 * p.resolution:  # ICP slid out of the window
@@ -228,7 +266,7 @@ def match(query: Query, fld: Field, p: MatchParams) -> dict:
     inlier_level = math.exp(-0.5 * (p.inlier_distance / p.sigma) ** 2)
     vals = values[-1]
     return {"ok": True, "reason": "", "score": float((vals >= inlier_level).mean()), "likelihood": float(vals.mean()),
-            "pose": pose, "yaw": float(math.atan2(pose[1, 0], pose[0, 0]))}
+            "second_likelihood": second, "pose": pose, "yaw": float(math.atan2(pose[1, 0], pose[0, 0]))}
 
 
 def mirrored(points_xy: np.ndarray) -> np.ndarray:

@@ -5,7 +5,8 @@ Calibrate registers consecutive scans (scan k+1 into scan k, correlative search 
 a local submap per frame, and scores a sample of pairs that cannot be revisits, each frame's submap against
 a *mirror image* of another frame's submap (the scene's statistics, but no rigid motion maps one onto the
 other); the acceptance threshold is the (1 - false_accept_rate) quantile of those scores. Verify searches
-the later frame's submap against the earlier frame's submap field.
+the later frame's submap against the earlier frame's submap field. Submap checks score the margin of the
+found pose over the best other pose (submap_score); the consecutive-scan links score likelihood.
 
 Task dicts follow paircheck's FrameStore.tasks, so run_sharded shards, resumes and distributes the work.
 """
@@ -36,6 +37,17 @@ def is_planar(meta: dict) -> bool:
     return bool((meta.get("sensor_settings") or {}).get("planar"))
 
 
+def submap_score(verify_cfg: dict) -> str:
+    """What a submap check scores. Under the null rule: the margin, mean likelihood at the found pose minus that
+    at the best other pose of the search (correlative.match's second_likelihood). The CARMEN candidates that
+    pass on likelihood alone but are wrong are corridors slid along their axis, symmetric rooms turned by 180
+    degrees and small submaps that fit anywhere: all fit at several poses, a recognised place at one. On the
+    full runs' candidates, at the mirror null's 0.002 quantile, the margin gave 98 % correct poses where the
+    likelihood gave 64 % (csail) and 96 % (fhw), with more edges. The paper's eps rule compares candidates with
+    the consecutive-scan links, scored by likelihood, so it keeps likelihood."""
+    return "margin" if verify_cfg.get("threshold_rule", "null") == "null" else "likelihood"
+
+
 def uses_correlative(meta: dict, verify_cfg: dict) -> bool:
     return meta.get("modality") == "lidar" and is_planar(meta) and verify_cfg["planar_matcher"] == "correlative"
 
@@ -54,6 +66,7 @@ class PlanarStore:
         self.xyz = np.memmap(frames_dir / "verify_xyz.f32", dtype=np.float32, mode="r").reshape(-1, 3)
         self.params = match_params(self.meta, verify_cfg)
         self.max_frames = int(verify_cfg.get("submap_max_frames", 0))
+        self.submap_score = submap_score(verify_cfg)
         self.kind, self.mirror = "scan", False
         self.sub_offsets = self.sub_xy = None
         if calibration_dir is not None and (calibration_dir / "submap_offsets.npy").is_file():
@@ -84,6 +97,7 @@ class PlanarStore:
         for start in range(0, len(pairs), shard_pairs):
             shard = pairs[start:start + shard_pairs]
             out.append({"modality": "planar", "pairs": shard, "mirror": self.mirror, "min_gap": min_gap,
+                        "score": self.submap_score if self.kind == "submap" else "likelihood",
                         "frames": {int(i): self.frame(int(i)) for i in np.unique(shard)},
                         "match": self.params.__dict__})
         return out
@@ -92,8 +106,9 @@ class PlanarStore:
 def check_planar_shard(task: dict) -> pa.Table:
     """Pairs (a, b): b's points (mirrored for the null) searched against a's field; the pose maps b into a.
 
-    score = mean likelihood of b's points at the found pose; inliers = per mille of them within
-    inlier_distance of a's points."""
+    score = mean likelihood of b's points at the found pose, or (task score "margin") that minus the mean
+    likelihood at the best other pose of the search; inliers = per mille of b's points within inlier_distance
+    of a's points."""
     from stages.geometry.paircheck import CHECK_SCHEMA
 
     p = co.MatchParams(**task["match"])
@@ -102,24 +117,25 @@ def check_planar_shard(task: dict) -> pa.Table:
     for a, b in np.asarray(task["pairs"]).tolist():
         if abs(b - a) < task.get("min_gap", 0):
             res = {"ok": False, "reason": f"submaps share scans (|i - j| < {task['min_gap']})", "score": 0.0,
-                   "likelihood": 0.0, "pose": np.eye(3), "yaw": 0.0}
-            _append(rows, a, b, res)
+                   "likelihood": 0.0, "second_likelihood": 0.0, "pose": np.eye(3), "yaw": 0.0}
+            _append(rows, a, b, res, task.get("score", "likelihood"))
             continue
         if a not in fields:
             fields[a] = co.likelihood_field(frames[a], p)
         if b not in queries:
             pts = co.mirrored(frames[b]) if task["mirror"] else frames[b]
             queries[b] = co.prepare_query(pts, p)
-        _append(rows, a, b, co.match(queries[b], fields[a], p))
+        _append(rows, a, b, co.match(queries[b], fields[a], p), task.get("score", "likelihood"))
     return pa.table(rows, schema=CHECK_SCHEMA)
 
 
-def _append(rows: dict, a: int, b: int, res: dict) -> None:
+def _append(rows: dict, a: int, b: int, res: dict, score: str) -> None:
     rows["src"].append(a)
     rows["dst"].append(b)
     rows["ok"].append(bool(res["ok"]))
     rows["reason"].append(res["reason"])
-    rows["score"].append(float(res["likelihood"]))  # separated true / false CARMEN pairs a little better
+    value = res["likelihood"] - (res.get("second_likelihood", 0.0) if score == "margin" else 0.0)
+    rows["score"].append(float(value))
     rows["inliers"].append(int(round(1000 * res["score"])))  # share within inlier_distance, per mille
     rows["rmse"].append(float("nan"))
     rows["yaw"].append(float(res["yaw"]))
@@ -246,7 +262,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     src = links.column("src").to_numpy()
     linked[src[ok]] = True
     linked[src[ok] + 1] = True
-    summary.update(null=kind, null_pairs=int(len(scores)), null_threshold=round(threshold, 4),
+    summary.update(null=kind, score=submaps.submap_score, null_pairs=int(len(scores)), null_threshold=round(threshold, 4),
                    null_quantiles={q: round(float(np.quantile(scores, q)), 4) for q in (0.5, 0.9, 0.99)}
                    if len(scores) else {}, frames_unlinked=int((~linked).sum()), link_failures=reason_counts(links),
                    sensor_settings=store.meta["sensor_settings"])
