@@ -113,6 +113,9 @@ class TrainConfig(Section):
     positives_per_query: int = Field(2, ge=1, description="positives drawn per query")
     negatives_per_query: int = Field(8, ge=1, description="negatives drawn per query (in-batch first)")
     augment: bool = Field(True, description="+A: random yaw (clouds) / circular roll (panoramas)")
+    augment_light: float = Field(1.0, ge=0, le=2, description="panoramas, with augment: strength of the light and "
+                                 "clutter augmentation (exposure, gamma, colour balance, cast shadows, occluding "
+                                 "blobs; 1 = the ranges in stages/learning/photometric.py); 0 = roll only")
     embed_batch: int = Field(64, ge=1, description="frames per forward when embedding the sequence")
 
 

@@ -73,7 +73,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                         queries_per_batch=cfg["queries_per_batch"], positives_per_query=cfg["positives_per_query"],
                         negatives_per_query=cfg["negatives_per_query"], margin=cfg["margin"],
                         augment=cfg["augment"], seed=seed, device=env.device, progress=env.progress,
-                        bev_shift=net["bev_shift_m"] / net["bev_radius"] if bev is not None else 0.0)
+                        bev_shift=net["bev_shift_m"] / net["bev_radius"] if bev is not None else 0.0,
+                        light=cfg["augment_light"])
     save_checkpoint(out / "checkpoint.pt", model, optimizer, {"epoch": env.epoch, "seed": conf["seed"]})
     (out / "network.json").write_text(json.dumps(network_spec(model), indent=2))
     descriptors = embed(model, data, batch_size=cfg["embed_batch"], device=env.device, progress=env.progress)

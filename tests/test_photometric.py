@@ -43,3 +43,15 @@ def test_per_image_standardisation_removes_exposure_and_white_balance():
     norm = lambda t: (t - torch.tensor(_RGB_MEAN).view(1, 3, 1, 1)) / torch.tensor(_RGB_STD).view(1, 3, 1, 1)
     assert not torch.allclose(norm(rgb), norm(gained), atol=0.1)
     assert torch.allclose(standardise_per_image(norm(rgb)), standardise_per_image(norm(gained)), atol=1e-4)
+
+
+def test_training_adds_the_light_to_the_roll_of_panoramas():
+    from stages.learning.training import _augment
+
+    x = _images()
+    def values(t):  # what a roll keeps: each image's values, in any order
+        return torch.sort(t.flatten(1), dim=1).values
+    rolled = _augment(x, "panorama", np.random.default_rng(0))
+    assert not torch.equal(rolled, x) and torch.equal(values(rolled), values(x))
+    lit = _augment(x, "panorama", np.random.default_rng(0), light=1.0)
+    assert not torch.allclose(values(lit), values(x), atol=1e-3)

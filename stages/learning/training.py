@@ -17,8 +17,9 @@ import torch
 from torch import nn
 
 from schemas.errors import PipelineError
-from stages.learning.nets import (atomic_write_bytes, backbone_of, load_into, load_state, network_spec, roll_azimuth,
-                                  roll_fraction, rotate_yaw, turn_images)
+from stages.learning.nets import (_RGB_MEAN, _RGB_STD, atomic_write_bytes, backbone_of, load_into, load_state,
+                                  network_spec, roll_azimuth, roll_fraction, rotate_yaw, turn_images)
+from stages.learning.photometric import augment_light
 
 # Sizes measured to train one epoch over 2,000 frames in well under 60 s on 2 CPU cores (bench/bench_train.py).
 DEFAULT_QUERIES_PER_BATCH = 16
@@ -151,7 +152,7 @@ def _to_tensor(batch: np.ndarray, device: str) -> torch.Tensor:
 
 
 def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator, backbone: str = "",
-             bev_shift: float = 0.0) -> torch.Tensor:
+             bev_shift: float = 0.0, light: float = 0.0) -> torch.Tensor:
     count = frames.shape[0]
     if backbone == "bev":  # BEV images: a turn by any angle (the network is exact at quarter turns only), and a
         # step of up to bev_shift (fraction of the half-width) in any direction: the other lane of a road
@@ -167,7 +168,9 @@ def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator, back
         yaw = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, size=count).astype(np.float32))
         return rotate_yaw(frames, yaw.to(frames.device))
     shift = torch.from_numpy(rng.integers(0, frames.shape[-1], size=count))
-    return roll_azimuth(frames, shift.to(frames.device))
+    frames = roll_azimuth(frames, shift.to(frames.device))
+    # panoramas: another light and other clutter per frame, so a positive pair rarely shares them
+    return augment_light(frames, rng, _RGB_MEAN, _RGB_STD, light) if light > 0 else frames
 
 
 def _padded(rows: list[np.ndarray], width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -183,7 +186,7 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
                 pos_indptr: np.ndarray, pos_indices: np.ndarray, nonneg_indptr: np.ndarray,
                 nonneg_indices: np.ndarray, *, modality: str, queries_per_batch: int, positives_per_query: int,
                 negatives_per_query: int, margin: float, augment: bool, seed: int, device: str = "cpu",
-                progress: Callable | None = None, bev_shift: float = 0.0) -> dict[str, Any]:
+                progress: Callable | None = None, bev_shift: float = 0.0, light: float = 0.0) -> dict[str, Any]:
     """One pass over every frame that has a positive, as a query, in a seeded random order.
 
     inputs (N, P, 3) lidar or (N, 3, H, W) panorama float32, possibly an np.memmap (read batch by batch).
@@ -230,7 +233,7 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
 
         frames = _to_tensor(inputs[unique], device)
         if augment:
-            frames = _augment(frames, modality, rng, backbone_of(model), bev_shift)
+            frames = _augment(frames, modality, rng, backbone_of(model), bev_shift, light)
         embedding = model(frames)
         frames_embedded += len(unique)
 
