@@ -151,6 +151,17 @@ class VerifyConfig(Section):
     ransac_iterations: int = Field(500, ge=1, description="RANSAC iterations")
     min_inliers: int = Field(30, ge=1, description="absolute floor of RANSAC inliers")
     shard_pairs: int = Field(256, ge=1, description="pairs per parallel task; finished shards survive a kill")
+    panorama_threshold: Literal["inliers", "tfvpr"] = Field(
+        "inliers", description="panoramas: inliers = accept at verify.panorama_min_inliers; tfvpr = the paper's "
+        "eps_i, the mean inliers of the frame against its temporal neighbours (which share the light of the "
+        "moment, so revisits under another light fall far below it)")
+    panorama_min_inliers: int = Field(60, ge=1, description="panoramas, panorama_threshold = inliers: RANSAC inliers "
+                                      "a pair needs")
+    panorama_pairs: Literal["mutual", "either", "all"] = Field(
+        "either", description="panoramas: which of the pairs that pass are kept. A pair of images fixes no "
+        "distance, so views 5-10 m along the street from a revisit pass too; either = a pair that is the best "
+        "(most inliers) of one of its frames, mutual = of both, all = every one (README: Panoramas under "
+        "changing light)")
     planar_matcher: Literal["correlative", "icp"] = Field(
         "correlative", description="2D laser scans: global correlative scan matching of local submaps "
         "(Olson 2009, Cartographer-style multi-resolution search over 360 degrees) or scan-to-scan ICP")

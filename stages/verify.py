@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
+from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
 from stages.geometry.paircheck2d import PlanarStore, failure_warning, reason_counts, uses_correlative
 
 VERSION = 3  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose
@@ -29,6 +29,25 @@ def accept_pairs(modality: str, ok: np.ndarray, score: np.ndarray, rmse: np.ndar
     return accepted, threshold.astype(np.float32)
 
 
+def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, score: np.ndarray,
+                          eps_pair: np.ndarray, cfg: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(accepted, threshold, reason of a rejection or "") of panorama pairs: inliers against the fixed
+    threshold (or the paper's eps), then only the best pair of a frame (verify.panorama_pairs)."""
+    ok, score = np.asarray(ok, bool), np.asarray(score, np.float64)
+    if cfg["panorama_threshold"] == "inliers":
+        threshold = np.full(len(score), float(max(cfg["panorama_min_inliers"], cfg["min_inliers"])), np.float32)
+    else:  # as accept_pairs: a frame whose temporal checks all failed accepts nothing
+        threshold = np.maximum(np.nan_to_num(eps_pair, nan=np.inf), float(cfg["min_inliers"])).astype(np.float32)
+    passed = ok & (score >= threshold)
+    why = np.where(ok & ~passed, "below threshold", "").astype(object)
+    if cfg["panorama_pairs"] == "all":
+        return passed, threshold, why
+    mutual = cfg["panorama_pairs"] == "mutual"
+    best = best_per_frame(src, dst, score, passed, mutual)
+    why[passed & ~best] = f"not the best pair of {'both frames' if mutual else 'either frame'}"
+    return passed & best, threshold, why
+
+
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg = conf["verify"]
     store = FrameStore(inputs["frames"])
@@ -42,16 +61,20 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                         f"verify e{env.epoch}")
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     translation = np.linalg.norm(poses[:, :3, 3], axis=1) if len(poses) else np.zeros(0)
-    accepted, threshold = accept_pairs(
-        store.modality, table.column("ok").to_numpy(zero_copy_only=False),
-        table.column("score").to_numpy(zero_copy_only=False),
-        np.nan_to_num(table.column("rmse").to_numpy(zero_copy_only=False), nan=0.0), translation,
-        PAIR_RULES[cfg["eps_pair"]](eps[src], eps[dst]) if len(src) else np.zeros(0),
-        min_fitness=0.0 if planar else cfg["min_fitness"], max_rmse=cfg["max_rmse"],
-        max_translation=cfg["max_translation"],
-        min_inliers=cfg["min_inliers"])
+    ok = table.column("ok").to_numpy(zero_copy_only=False)
+    score = table.column("score").to_numpy(zero_copy_only=False)
+    eps_pair = PAIR_RULES[cfg["eps_pair"]](eps[src], eps[dst]) if len(src) else np.zeros(0)
+    if store.modality == "panorama":
+        accepted, threshold, why = accept_panorama_pairs(src, dst, ok, score, eps_pair, cfg)
+    else:
+        accepted, threshold = accept_pairs(
+            store.modality, ok, score, np.nan_to_num(table.column("rmse").to_numpy(zero_copy_only=False), nan=0.0),
+            translation, eps_pair, min_fitness=0.0 if planar else cfg["min_fitness"], max_rmse=cfg["max_rmse"],
+            max_translation=cfg["max_translation"], min_inliers=cfg["min_inliers"])
+        why = np.where(accepted, "", "below threshold").astype(object)
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
-    reasons[(~accepted) & (reasons == "")] = "below threshold"
+    fill = (reasons == "") & (why != "")
+    reasons[fill] = why[fill]
     table = table.append_column("accepted", pa.array(accepted)).append_column("threshold", pa.array(threshold))
     table = table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons.tolist(), pa.string()))
     table = table.append_column("feature_distance", candidates.column("feature_distance"))

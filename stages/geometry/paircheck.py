@@ -144,3 +144,25 @@ def run_sharded(store: FrameStore, pairs: np.ndarray, verify_cfg: dict, shard_di
 
 def pairs_array(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return np.stack([np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64)], axis=1).reshape(-1, 2)
+
+
+def best_per_frame(src: np.ndarray, dst: np.ndarray, score: np.ndarray, passed: np.ndarray,
+                   mutual: bool = False) -> np.ndarray:
+    """(K,) bool: the passing pairs that are the best-scoring passing pair of their src or of their dst
+    (mutual: of both).
+
+    A panorama pair fixes the direction of the translation but not its length, so the frames 5-10 m
+    along the street from a revisit pass the inlier test too; the one with the most inliers is the
+    closest view of the place."""
+    src, dst = np.asarray(src, np.int64), np.asarray(dst, np.int64)
+    score = np.where(np.asarray(passed, bool), np.asarray(score, np.float64), -np.inf)
+    if len(src) == 0:
+        return np.zeros(0, dtype=bool)
+    frame = np.concatenate([src, dst])  # each pair under both of its frames
+    pair = np.concatenate([np.arange(len(src)), np.arange(len(src))])
+    both = np.concatenate([score, score])
+    order = np.lexsort((pair, -both, frame))  # per frame: best score first, ties by pair order
+    first = order[np.r_[True, frame[order][1:] != frame[order][:-1]]]
+    times_best = np.bincount(pair[first], minlength=len(src))
+    keep = times_best >= (2 if mutual else 1)
+    return keep & np.isfinite(score)

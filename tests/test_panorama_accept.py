@@ -1,0 +1,51 @@
+"""Panorama acceptance: a passing pair stays when it is the best passing pair of one of its frames."""
+from __future__ import annotations
+
+import numpy as np
+
+from stages.geometry.paircheck import best_per_frame
+
+
+def test_best_per_frame_drops_pairs_that_are_neither_frames_best():
+    # frame 0's candidates 10 and 11 (views along the street): 0-11 is frame 0's best; 0-10 is not, and
+    # frame 10 has a better pair of its own (10-30), so 0-10 goes; a failed pair never stays, even with
+    # the highest score
+    src = np.array([0, 0, 10, 7])
+    dst = np.array([10, 11, 30, 20])
+    score = np.array([80.0, 120.0, 100.0, 300.0])
+    passed = np.array([True, True, True, False])
+    assert best_per_frame(src, dst, score, passed).tolist() == [False, True, True, False]
+    # once 10-30 fails, 0-10 is frame 10's best passing pair again
+    assert best_per_frame(src, dst, score, np.array([True, True, False, False])).tolist() == [True, True, False, False]
+    # mutual: 0-11 is the best of 0 and of 11; 10-30 of 10 and of 30; 0-10 of neither
+    assert best_per_frame(src, dst, score, passed, mutual=True).tolist() == [False, True, True, False]
+    # 5-11 (70) is frame 5's only pair, but 11's best is 0-11: not mutual, though the best of one frame
+    src2, dst2 = np.array([0, 5]), np.array([11, 11])
+    assert best_per_frame(src2, dst2, np.array([120.0, 70.0]), np.array([True, True]), mutual=True).tolist() == [True, False]
+    assert best_per_frame(src2, dst2, np.array([120.0, 70.0]), np.array([True, True])).tolist() == [True, True]
+
+
+def test_best_per_frame_ties_and_empty():
+    kept = best_per_frame(np.array([0, 0]), np.array([1, 2]), np.array([5.0, 5.0]), np.array([True, True]))
+    assert kept.tolist() == [True, True]  # 0-1 is frame 0's best (first of the tie), 0-2 is frame 2's
+    assert best_per_frame(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0, bool)).tolist() == []
+
+
+
+def test_panorama_pairs_pass_the_inlier_threshold_then_only_a_frames_best_stays():
+    from schemas.config import VerifyConfig
+    from stages.verify import accept_panorama_pairs
+
+    cfg = VerifyConfig().model_dump()
+    assert (cfg["panorama_threshold"], cfg["panorama_min_inliers"], cfg["panorama_pairs"]) == ("inliers", 60, "either")
+    src, dst = np.array([0, 0, 10, 3, 4]), np.array([10, 11, 30, 40, 41])
+    ok = np.array([True, True, True, True, False])
+    score = np.array([80.0, 120.0, 100.0, 59.0, 300.0])
+    eps = np.array([160.0, 160.0, 90.0, 50.0, 50.0])  # the paper's eps: temporal neighbours share the light
+    accepted, threshold, why = accept_panorama_pairs(src, dst, ok, score, eps, cfg)
+    assert accepted.tolist() == [False, True, True, False, False] and threshold.tolist() == [60.0] * 5
+    assert why.tolist() == ["not the best pair of either frame", "", "", "below threshold", ""]
+    accepted, _, _ = accept_panorama_pairs(src, dst, ok, score, eps, {**cfg, "panorama_pairs": "all"})
+    assert accepted.tolist() == [True, True, True, False, False]
+    accepted, threshold, _ = accept_panorama_pairs(src, dst, ok, score, eps, {**cfg, "panorama_threshold": "tfvpr"})
+    assert accepted.tolist() == [False, False, True, True, False] and threshold[0] == 160.0
