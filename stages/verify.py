@@ -31,21 +31,29 @@ def accept_pairs(modality: str, ok: np.ndarray, score: np.ndarray, rmse: np.ndar
 
 def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, score: np.ndarray,
                           eps_pair: np.ndarray, cfg: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(accepted, threshold, reason of a rejection or "") of panorama pairs: inliers against the fixed
-    threshold (or the paper's eps), then only the best pair of a frame (verify.panorama_pairs)."""
+    """(accepted, threshold, reason of a rejection or "") of panorama pairs.
+
+    A pair that scores like the frames' temporal neighbours (the paper's eps) is the same place. Below
+    that, a pair needs verify.panorama_min_inliers and to be the best pair of one of its frames
+    (verify.panorama_pairs): revisits under another light score well below eps, and the views 5-10 m
+    along the street from a revisit pass the inlier test too. panorama_threshold = tfvpr: eps alone."""
     ok, score = np.asarray(ok, bool), np.asarray(score, np.float64)
-    if cfg["panorama_threshold"] == "inliers":
-        threshold = np.full(len(score), float(max(cfg["panorama_min_inliers"], cfg["min_inliers"])), np.float32)
-    else:  # as accept_pairs: a frame whose temporal checks all failed accepts nothing
-        threshold = np.maximum(np.nan_to_num(eps_pair, nan=np.inf), float(cfg["min_inliers"])).astype(np.float32)
-    passed = ok & (score >= threshold)
+    # as accept_pairs: a frame whose temporal checks all failed has no eps
+    eps = np.maximum(np.nan_to_num(eps_pair, nan=np.inf), float(cfg["min_inliers"])).astype(np.float32)
+    like_temporal = ok & (score >= eps)
+    if cfg["panorama_threshold"] == "tfvpr":
+        return like_temporal, eps, np.where(ok & ~like_temporal, "below threshold", "").astype(object)
+    floor = np.full(len(score), float(max(cfg["panorama_min_inliers"], cfg["min_inliers"])), np.float32)
+    passed = ok & (score >= floor)
     why = np.where(ok & ~passed, "below threshold", "").astype(object)
     if cfg["panorama_pairs"] == "all":
-        return passed, threshold, why
-    mutual = cfg["panorama_pairs"] == "mutual"
-    best = best_per_frame(src, dst, score, passed, mutual)
-    why[passed & ~best] = f"not the best pair of {'both frames' if mutual else 'either frame'}"
-    return passed & best, threshold, why
+        accepted = passed | like_temporal
+    else:
+        mutual = cfg["panorama_pairs"] == "mutual"
+        accepted = (passed & best_per_frame(src, dst, score, passed, mutual)) | like_temporal
+        why[passed & ~accepted] = f"below eps and not the best pair of {'both frames' if mutual else 'either frame'}"
+    why[accepted] = ""
+    return accepted, np.where(like_temporal, eps, floor).astype(np.float32), why
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:

@@ -43,9 +43,16 @@ def test_panorama_pairs_pass_the_inlier_threshold_then_only_a_frames_best_stays(
     score = np.array([80.0, 120.0, 100.0, 59.0, 300.0])
     eps = np.array([160.0, 160.0, 90.0, 50.0, 50.0])  # the paper's eps: temporal neighbours share the light
     accepted, threshold, why = accept_panorama_pairs(src, dst, ok, score, eps, cfg)
-    assert accepted.tolist() == [False, True, True, False, False] and threshold.tolist() == [60.0] * 5
-    assert why.tolist() == ["not the best pair of either frame", "", "", "below threshold", ""]
+    # 0-10 is neither frame's best and below eps; 10-30 and 3-40 (59 inliers, under 60) score like
+    # temporal pairs of their frames (eps 90, 50): kept
+    assert accepted.tolist() == [False, True, True, True, False]
+    assert threshold.tolist() == [60.0, 60.0, 90.0, 50.0, 60.0]
+    assert why.tolist() == ["below eps and not the best pair of either frame", "", "", "", ""]
     accepted, _, _ = accept_panorama_pairs(src, dst, ok, score, eps, {**cfg, "panorama_pairs": "all"})
-    assert accepted.tolist() == [True, True, True, False, False]
+    assert accepted.tolist() == [True, True, True, True, False]
     accepted, threshold, _ = accept_panorama_pairs(src, dst, ok, score, eps, {**cfg, "panorama_threshold": "tfvpr"})
     assert accepted.tolist() == [False, False, True, True, False] and threshold[0] == 160.0
+    # a pair above eps stays even when it is not a frame's best
+    accepted, _, _ = accept_panorama_pairs(np.array([0, 0]), np.array([1, 2]), np.ones(2, bool),
+                                           np.array([200.0, 170.0]), np.array([160.0, 160.0]), cfg)
+    assert accepted.tolist() == [True, True]
