@@ -100,6 +100,10 @@ class NetConfig(Section):
     bev_shift_m: float = Field(3.0, ge=0, description="metres; bev backbone, with train.augment: each image also "
                                "steps by up to this far in a random direction (revisits on the other lane are 2-4 m "
                                "across); 0 = turns only")
+    image_norm: Literal["dataset", "per_image"] = Field(
+        "per_image", description="panoramas: per_image = each image's channels to zero mean and unit variance "
+        "before the CNN (a change of exposure or white balance between visits then changes nothing); dataset = "
+        "one fixed RGB mean and std for every image (before issue 13)")
     yaw_orbit: int = Field(1, ge=1, le=16, description="pointnetvlad: K > 1 pools the cloud turned by 360/K degree "
                            "steps as one point set (yaw invariance built in; K = 4 trains about 7x slower); 1 = plain "
                            "PointNetVLAD")
@@ -159,10 +163,10 @@ class VerifyConfig(Section):
     panorama_min_inliers: int = Field(60, ge=1, description="panoramas, panorama_threshold = inliers: RANSAC inliers "
                                       "a pair needs")
     panorama_pairs: Literal["mutual", "either", "all"] = Field(
-        "either", description="panoramas: which of the pairs that pass are kept. A pair of images fixes no "
-        "distance, so views 5-10 m along the street from a revisit pass too; either = a pair that is the best "
-        "(most inliers) of one of its frames, mutual = of both, all = every one (README: Panoramas under "
-        "changing light)")
+        "mutual", description="panoramas: which of the pairs below eps_i that pass panorama_min_inliers are kept. "
+        "A pair of images fixes no distance, so views 5-10 m along the street from a revisit pass too; mutual = "
+        "a pair that is the best (most inliers) of both its frames, either = of one of them (more coverage, "
+        "less precision), all = every one (README: Panoramas under changing light)")
     planar_matcher: Literal["correlative", "icp"] = Field(
         "correlative", description="2D laser scans: global correlative scan matching of local submaps "
         "(Olson 2009, Cartographer-style multi-resolution search over 360 degrees) or scan-to-scan ICP")

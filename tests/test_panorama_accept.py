@@ -37,7 +37,8 @@ def test_panorama_pairs_pass_the_inlier_threshold_then_only_a_frames_best_stays(
     from stages.verify import accept_panorama_pairs
 
     cfg = VerifyConfig().model_dump()
-    assert (cfg["panorama_threshold"], cfg["panorama_min_inliers"], cfg["panorama_pairs"]) == ("inliers", 60, "either")
+    assert (cfg["panorama_threshold"], cfg["panorama_min_inliers"], cfg["panorama_pairs"]) == ("inliers", 60, "mutual")
+    cfg["panorama_pairs"] = "either"
     src, dst = np.array([0, 0, 10, 3, 4]), np.array([10, 11, 30, 40, 41])
     ok = np.array([True, True, True, True, False])
     score = np.array([80.0, 120.0, 100.0, 59.0, 300.0])
@@ -56,3 +57,6 @@ def test_panorama_pairs_pass_the_inlier_threshold_then_only_a_frames_best_stays(
     accepted, _, _ = accept_panorama_pairs(np.array([0, 0]), np.array([1, 2]), np.ones(2, bool),
                                            np.array([200.0, 170.0]), np.array([160.0, 160.0]), cfg)
     assert accepted.tolist() == [True, True]
+    # mutual (the default): 0-11 is the best of 0 and of 11, 0-10 of neither; 3-40 and 10-30 stay by eps
+    accepted, _, _ = accept_panorama_pairs(src, dst, ok, score, eps, {**cfg, "panorama_pairs": "mutual"})
+    assert accepted.tolist() == [False, True, True, True, False]

@@ -55,3 +55,18 @@ def test_training_adds_the_light_to_the_roll_of_panoramas():
     assert not torch.equal(rolled, x) and torch.equal(values(rolled), values(x))
     lit = _augment(x, "panorama", np.random.default_rng(0), light=1.0)
     assert not torch.allclose(values(lit), values(x), atol=1e-3)
+
+
+def test_the_panorama_network_with_per_image_norm_ignores_exposure_and_white_balance():
+    from stages.learning.nets import build_network, network_from_spec, network_spec
+
+    torch.manual_seed(0)
+    net = build_network("panorama", (8, 16), 4, 32, input_shape=(3, 32, 128), image_norm="per_image").eval()
+    assert network_from_spec(network_spec(net)).image_norm == "per_image"
+    x = _images(2)
+    rgb = torch.from_numpy(_rgb(x)) * torch.tensor([0.6, 0.7, 0.9]).view(1, 3, 1, 1)
+    darker = (rgb - torch.tensor(_RGB_MEAN).view(1, 3, 1, 1)) / torch.tensor(_RGB_STD).view(1, 3, 1, 1)
+    with torch.no_grad():
+        assert torch.allclose(net(x), net(darker), atol=1e-4)
+        plain = build_network("panorama", (8, 16), 4, 32, input_shape=(3, 32, 128)).eval()
+        assert not torch.allclose(plain(x), plain(darker), atol=1e-2)

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from schemas.errors import PipelineError
+from stages.learning.photometric import standardise_per_image
 
 MODALITIES = ("lidar", "panorama")
 DEFAULT_LIDAR_POINTS = 1024  # points per cloud fed to PointNetVLAD
@@ -147,9 +148,11 @@ class CylinderNetVLAD(nn.Module):
     such a shift: with azimuth_stride 1, to a turn of the sensor by any whole number of sectors."""
 
     def __init__(self, widths: tuple[int, ...] = (16, 32, 64, 128), clusters: int = 16, out_dim: int = 256,
-                 input_shape: tuple[int, ...] | None = None, azimuth_stride: int = 2, modality: str = "panorama"):
+                 input_shape: tuple[int, ...] | None = None, azimuth_stride: int = 2, modality: str = "panorama",
+                 image_norm: str = "dataset"):
         super().__init__()
         self.modality = modality
+        self.image_norm = image_norm
         self.widths = tuple(int(w) for w in widths)
         self.clusters = int(clusters)
         self.out_dim = int(out_dim)
@@ -168,6 +171,8 @@ class CylinderNetVLAD(nn.Module):
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
         """CNN feature map (B, C, H / stride, W / stride) before NetVLAD."""
+        if self.image_norm == "per_image":  # exposure and white balance of the whole image removed
+            images = standardise_per_image(images)
         return self.cnn(images)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -175,9 +180,10 @@ class CylinderNetVLAD(nn.Module):
 
 
 def PanoramaNetVLAD(widths: tuple[int, ...] = (16, 32, 64, 128), clusters: int = 16, out_dim: int = 256,
-                    input_shape: tuple[int, ...] | None = None) -> CylinderNetVLAD:
+                    input_shape: tuple[int, ...] | None = None, image_norm: str = "dataset") -> CylinderNetVLAD:
     """The panorama network: CylinderNetVLAD on (3, H, W) RGB, stride 2 along the azimuth."""
-    return CylinderNetVLAD(widths, clusters, out_dim, input_shape, azimuth_stride=2, modality="panorama")
+    return CylinderNetVLAD(widths, clusters, out_dim, input_shape, azimuth_stride=2, modality="panorama",
+                           image_norm=image_norm)
 
 
 class LiftC4(nn.Module):
@@ -276,7 +282,7 @@ def backbone_of(model: nn.Module) -> str:
 
 def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim: int,
                   input_shape: tuple[int, ...] | None = None, yaw_orbit: int = 1,
-                  backbone: str = "pointnetvlad", bev: dict | None = None) -> nn.Module:
+                  backbone: str = "pointnetvlad", bev: dict | None = None, image_norm: str = "dataset") -> nn.Module:
     """A fresh network; its initial weights come from torch's global seed (torch.manual_seed before).
     LiDAR: backbone "pointnetvlad" on (P, 3) points, "polar" on (C, rings, sectors) polar images or "bev" on
     (C, cells, cells) bird's-eye-view images (`bev`: their radius and voxel, see BEVNetVLAD)."""
@@ -299,7 +305,7 @@ def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim
         return BEVNetVLAD(tuple(widths), clusters, out_dim, input_shape, **(bev or {}))
     if modality == "lidar":
         raise PipelineError(f"unknown backbone {backbone!r}; expected one of {BACKBONES}", where="net.backbone")
-    return PanoramaNetVLAD(tuple(widths), clusters, out_dim, input_shape)
+    return PanoramaNetVLAD(tuple(widths), clusters, out_dim, input_shape, image_norm=image_norm)
 
 
 def network_spec(model: nn.Module) -> dict[str, Any]:
@@ -312,6 +318,8 @@ def network_spec(model: nn.Module) -> dict[str, Any]:
         spec["backbone"] = "polar"
     if backbone_of(model) == "bev":
         spec.update(backbone="bev", bev={"radius": model.radius, "voxel": model.voxel})
+    if getattr(model, "image_norm", "dataset") != "dataset":
+        spec["image_norm"] = model.image_norm
     return spec
 
 
@@ -320,7 +328,7 @@ def network_from_spec(spec: dict[str, Any]) -> nn.Module:
         return build_network(spec["modality"], tuple(int(w) for w in spec["widths"]), int(spec["clusters"]),
                              int(spec["out_dim"]), tuple(int(s) for s in spec.get("input_shape") or ()) or None,
                              yaw_orbit=int(spec.get("yaw_orbit", 1)), backbone=spec.get("backbone", "pointnetvlad"),
-                             bev=spec.get("bev"))
+                             bev=spec.get("bev"), image_norm=spec.get("image_norm", "dataset"))
     except (KeyError, TypeError, ValueError) as exc:
         raise PipelineError(f"invalid network spec ({type(exc).__name__}: {exc})", where=SPEC_FILE) from exc
 
