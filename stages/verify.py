@@ -34,8 +34,8 @@ def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, scor
     """(accepted, threshold, reason of a rejection or "") of panorama pairs.
 
     A pair that scores like the frames' temporal neighbours (the paper's eps) is the same place. Below
-    that, a pair needs verify.panorama_min_inliers and to be the best pair of one of its frames
-    (verify.panorama_pairs): revisits under another light score well below eps, and the views 5-10 m
+    that, a pair needs verify.panorama_min_inliers and to be the best pair of both its frames (or of one:
+    verify.panorama_pairs): revisits under another light score well below eps, and the views 5-10 m
     along the street from a revisit pass the inlier test too. panorama_threshold = tfvpr: eps alone."""
     ok, score = np.asarray(ok, bool), np.asarray(score, np.float64)
     # as accept_pairs: a frame whose temporal checks all failed has no eps
