@@ -155,11 +155,12 @@ class VerifyConfig(Section):
     ransac_iterations: int = Field(500, ge=1, description="RANSAC iterations")
     min_inliers: int = Field(30, ge=1, description="absolute floor of RANSAC inliers")
     shard_pairs: int = Field(256, ge=1, description="pairs per parallel task; finished shards survive a kill")
-    panorama_threshold: Literal["inliers", "tfvpr"] = Field(
-        "inliers", description="panoramas: inliers = a pair at the paper's eps_i or, below it, at "
-        "verify.panorama_min_inliers and the best of one of its frames (verify.panorama_pairs); tfvpr = eps_i "
-        "alone, the mean inliers of the frame against its temporal neighbours (which share the light of the "
-        "moment, so revisits under another light fall far below it)")
+    panorama_threshold: Literal["tfvpr", "inliers"] = Field(
+        "tfvpr", description="panoramas: tfvpr = the paper's eps_i, the mean inliers of the frame against its "
+        "temporal neighbours (which share the light of the moment, so revisits under another light fall far "
+        "below it); inliers = eps_i or, below it, verify.panorama_min_inliers and the best pair of its frames "
+        "(verify.panorama_pairs): 74 % instead of 4 % coverage with vlad's candidates, but 62 % correct with "
+        "tfvpr's on panorama-reverse:400, so not the default (README)")
     panorama_min_inliers: int = Field(60, ge=1, description="panoramas, panorama_threshold = inliers: RANSAC inliers "
                                       "a pair needs")
     panorama_pairs: Literal["mutual", "either", "all"] = Field(

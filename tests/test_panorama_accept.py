@@ -37,8 +37,8 @@ def test_panorama_pairs_pass_the_inlier_threshold_then_only_a_frames_best_stays(
     from stages.verify import accept_panorama_pairs
 
     cfg = VerifyConfig().model_dump()
-    assert (cfg["panorama_threshold"], cfg["panorama_min_inliers"], cfg["panorama_pairs"]) == ("inliers", 60, "mutual")
-    cfg["panorama_pairs"] = "either"
+    assert (cfg["panorama_threshold"], cfg["panorama_min_inliers"], cfg["panorama_pairs"]) == ("tfvpr", 60, "mutual")
+    cfg.update(panorama_threshold="inliers", panorama_pairs="either")
     src, dst = np.array([0, 0, 10, 3, 4]), np.array([10, 11, 30, 40, 41])
     ok = np.array([True, True, True, True, False])
     score = np.array([80.0, 120.0, 100.0, 59.0, 300.0])
