@@ -5,6 +5,7 @@ Worker processes run one thread each (no oversubscription of the cores)."""
 from __future__ import annotations
 
 import logging
+import os
 import warnings
 from typing import Any, Callable, Iterable, Iterator
 
@@ -15,6 +16,12 @@ log = logging.getLogger("tfvpr")
 # which is what we want and would add lines after the one-line error the user gets.
 warnings.filterwarnings("ignore", message=r".*tasks which were still being processed by the workers have been cancelled",
                         category=UserWarning)
+# The same stop can leave loky's resource tracker (a process of its own, which inherits the environment)
+# cleaning up a semaphore at exit and saying so in two warnings after the error line (seen in 2 of ~4 full
+# test runs under load); the cleanup is right, the lines are noise.
+_QUIET_TRACKER = "ignore::UserWarning:joblib.externals.loky.backend.resource_tracker"
+if _QUIET_TRACKER not in os.environ.get("PYTHONWARNINGS", ""):
+    os.environ["PYTHONWARNINGS"] = ",".join(filter(None, [os.environ.get("PYTHONWARNINGS", ""), _QUIET_TRACKER]))
 
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
