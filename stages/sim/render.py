@@ -210,12 +210,7 @@ def _cast(world: World, origin: np.ndarray, dirs_world: np.ndarray) -> dict:
 
 def _cast_from(world: World, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """(K,) bool: does a ray from each origin along one direction hit anything?"""
-    import open3d as o3d
-
-    rays = np.empty((origins.shape[0], 6), dtype=np.float32)
-    rays[:, :3] = origins
-    rays[:, 3:] = direction
-    return np.isfinite(world.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+    return np.isfinite(_cast(world, origins, np.broadcast_to(direction, origins.shape))["t_hit"])
 
 
 # ---------------------------------------------------------------------------------------------------
