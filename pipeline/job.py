@@ -184,6 +184,7 @@ def _run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[
 
         try:
             done = Runner(run_dir, nodes, make_env).run(force)
+            _record_sensor_settings(run_dir, record, done)
             if spec.poses is None:  # said after the run, so an error stays the only line
                 log.warning("evaluate skipped: the dataset has no ground-truth poses (report/report.html shows the run "
                             "without metrics)")
@@ -192,6 +193,18 @@ def _run_job(dataset_dir: Path, run_dir: Path, conf: PipelineConfig, force: set[
             executors.close()
             logging.getLogger("tfvpr").removeHandler(handler)
             handler.close()
+
+
+def _record_sensor_settings(run_dir: Path, record: dict, done: dict[str, Path]) -> None:
+    """run.json also gets what ingest measured of the scans and the settings it derived from them (2D laser:
+    verification voxel, normal radius, minimum points, correlative grid), so a run says what it chose."""
+    meta_path = done["ingest"] / "meta.json" if "ingest" in done else None
+    if meta_path is None or not meta_path.is_file():
+        return
+    sensor = json.loads(meta_path.read_text()).get("sensor_settings")
+    if sensor is not None and record.get("sensor_settings") != sensor:
+        record["sensor_settings"] = sensor
+        write_json_atomic(run_dir / "run.json", record)
 
 
 def run_status(run_dir: Path) -> list[tuple[str, str, str]]:

@@ -82,8 +82,11 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             out / "trajectory_closures.png", positions, kept, rejected, unchecked,
             f"{trajectory_name}: verified closures"), "trajectory with the verified closures: green consistent, "
                                                      "red rejected by the consistency stage, blue not checked"))
-    sections.append({"heading": "Overview", "images": images,
-                     "tables": [("run", [{"": k, "value": v} for k, v in overview.items()])]})
+    tables = [("run", [{"": k, "value": v} for k, v in overview.items()])]
+    if meta.get("sensor_settings"):
+        tables.append(("settings from the data (ingest measured the scans; 2D laser settings derived from them, "
+                       "keys set by the user win)", _sensor_rows(meta["sensor_settings"])))
+    sections.append({"heading": "Overview", "images": images, "tables": tables})
 
     matrix = {"temporal": _pairs(edges.filter(pc.equal(kind, "temporal"))), "verified": kept if len(
         unchecked) == 0 else np.concatenate([kept, unchecked]), "consistency rejected": rejected}
@@ -102,6 +105,21 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                                  sections)
     return {"sections": len(sections), "images": sum(len(s.get("images", ())) for s in sections),
             "with_ground_truth": "evaluate" in inputs}
+
+
+SENSOR_KEYS = {  # ingest's sensor_settings -> what the report calls them
+    "scans_measured": "scans measured", "median_range": "median range [m]", "p95_range": "95th-percentile range [m]",
+    "max_range": "max range [m]", "points_per_scan": "points per scan (median)", "extent": "scan extent [m]",
+    "planar": "planar (2D laser)", "voxel": "verification voxel [m]", "normal_radius": "normal radius [m]",
+    "max_correspondence": "ICP correspondence distance [m]", "min_points": "minimum points",
+    "points_after_voxel": "points after the voxel (median)", "network_max_range": "network range normalisation [m]",
+    "grid_resolution": "correlative grid resolution [m]", "likelihood_sigma": "likelihood sigma [m]",
+    "reach": "query points used within [m]"}
+
+
+def _sensor_rows(sensor: dict) -> list[dict]:
+    return [{"": SENSOR_KEYS.get(k, k), "value": round(v, 3) if isinstance(v, float) else v}
+            for k, v in sensor.items()]
 
 
 def _scores_section(out: Path, frames_dir: Path, inputs: dict, decisions) -> dict:

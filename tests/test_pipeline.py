@@ -54,6 +54,9 @@ def test_run_writes_every_export(lidar_run):
     assert (lidar_run / "report" / "report.html").stat().st_size > 10_000
     info = json.loads((lidar_run / "run.json").read_text())
     assert info["seed"] == 0 and "torch" in info["versions"] and info["config"]["run"]["epochs"] == 2
+    # what ingest measured of the scans is recorded (3D LiDAR: the facts; 2D laser adds the derived settings)
+    assert info["sensor_settings"]["planar"] is False and info["sensor_settings"]["median_range"] > 1.0
+    assert "settings from the data" in (lidar_run / "report" / "report.html").read_text(encoding="utf-8")
     assert (lidar_run / "config.toml").is_file()
 
 
