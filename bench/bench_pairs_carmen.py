@@ -345,7 +345,7 @@ def _corr_chunk(args) -> list[dict]:
 def check_correlative(points, poses, pairs, workers: int, null: str | None = None,
                       false_accept_rate: float | None = None, link_min: float | None = None,
                       radius: float | None = None, max_frames: int | None = None, null_pairs: int | None = None,
-                      score_key: str = "margin", query: str = "submap", params: dict | None = None,
+                      score_key: str | None = None, query: str = "submap", params: dict | None = None,
                       symmetric: bool = False) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
@@ -354,6 +354,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     from stages.geometry.paircheck2d import LINK_MIN_SCORE, NULL_NEAR_WINDOW, NULL_SEED, null_pairs as make_null
 
     defaults = VerifyConfig()
+    score_key = defaults.null_score if score_key is None else score_key
     link_min = LINK_MIN_SCORE if link_min is None else link_min
     null = defaults.null if null is None else null
     false_accept_rate = defaults.false_accept_rate if false_accept_rate is None else false_accept_rate
@@ -391,11 +392,25 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
             _corr_query(state, i)
         null_in = np.concatenate([sample, np.zeros((len(sample), 1), np.int64)], axis=1)
     null_res = _run_chunks(_corr_chunk, state, null_in, workers)
-    null_scores = np.array([_value(r, score_key) for r in null_res])
-    threshold = float(np.quantile(null_scores, 1.0 - false_accept_rate)) if len(null_scores) else float("inf")
+
+    def quantile(values: np.ndarray) -> float:
+        return float(np.quantile(values, 1.0 - false_accept_rate)) if len(values) else float("inf")
+
+    # both (verify.null_score = both): the margin is the score (ROC AUC) and the likelihood a second test,
+    # each against its own null quantile
+    first = "margin" if score_key == "both" else score_key
+    null_scores = np.array([_value(r, first) for r in null_res])
+    threshold = quantile(null_scores)
     ok = np.array([r["ok"] for r in res])
-    score = np.array([_value(r, score_key) for r in res])
+    score = np.array([_value(r, first) for r in res])
     accepted = ok & (score > threshold)
+    extra = {}
+    if score_key == "both":
+        null_lik = np.array([_value(r, "likelihood") for r in null_res])
+        likelihood_threshold = quantile(null_lik)
+        accepted &= np.array([_value(r, "likelihood") for r in res]) > likelihood_threshold
+        extra = {"threshold_likelihood": round(likelihood_threshold, 4),
+                 "null_quantiles_likelihood": np.round(np.quantile(null_lik, [0.5, 0.9, 0.99, 1.0]), 4).tolist()}
     reasons = {}
     for r in res:
         if not r["ok"]:
@@ -403,7 +418,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
             reasons[key] = reasons.get(key, 0) + 1
     return {"score": score, "ok": ok, "accepted": accepted, "transform": np.stack([r["transform"] for r in res]),
             "prep_s": prep_s, "check_s": check_s, "reasons": reasons, "null": null,
-            "threshold": round(threshold, 4),
+            "threshold": round(threshold, 4), **extra,
             "null_quantiles": np.round(np.quantile(null_scores, [0.5, 0.9, 0.99, 1.0]), 4).tolist(),
             "links_ok": round(float(state["link_ok"].mean()), 4),
             "settings": {**state["derived"], "radius": radius, "max_frames": max_frames, "link_min": link_min,
@@ -438,7 +453,7 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
         "pairs_per_s": round(len(pairs) / res["check_s"], 1), "prep_s": round(res["prep_s"], 2),
         "workers": workers, "unscorable_reasons": res.get("reasons", {}), "settings": res.get("settings", {}),
     }
-    for key in ("null", "threshold", "null_quantiles", "links_ok"):
+    for key in ("null", "threshold", "threshold_likelihood", "null_quantiles", "null_quantiles_likelihood", "links_ok"):
         if key in res:
             row[key] = res[key]
     return row
@@ -452,8 +467,8 @@ def main(argv=None) -> None:
     parser.add_argument("--null", default=None, help="correlative: empirical null (mirror | far | mirror-bench; "
                         "default verify.null)")
     parser.add_argument("--far", type=float, default=None, help="correlative: false_accept_rate (default verify's)")
-    parser.add_argument("--score", default=None, help="correlative: likelihood | margin (default margin, as "
-                        "verify scores under the null rule)")
+    parser.add_argument("--score", default=None, help="correlative: likelihood | margin | both (margin "
+                        "and likelihood each above its null quantile; default verify.null_score)")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
     args = parser.parse_args(argv)
     if not DATA.is_dir():

@@ -181,6 +181,12 @@ class VerifyConfig(Section):
         "they are (holds the scene's aliasing, but also its true revisits, which raise the threshold)")
     false_accept_rate: float = Field(0.002, gt=0, lt=1, description="threshold_rule = null: share of null pairs "
                                      "allowed to pass (measured on CARMEN logs, bench/bench_pairs_carmen.py)")
+    null_score: Literal["margin", "likelihood", "both"] = Field(
+        "margin", description="threshold_rule = null: what a 2D laser pair must beat the null's (1 - "
+        "false_accept_rate) quantile on: margin = mean likelihood at the found pose minus that at the best other "
+        "pose; likelihood = the mean likelihood; both = each against its own quantile (more precise, fewer edges: "
+        "on the CARMEN full runs 99.6-100 % correct but coverage 68 / 53 / 3 % on fhw / freiburg-campus / csail "
+        "against 74 / 60 / 21 % for margin, see README)")
     null_pairs: int = Field(1000, ge=20, description="threshold_rule = null: null pairs scored per sequence")
     submap_radius: float = Field(10.0, gt=0, description="metres of travel; 2D laser submaps hold the temporal "
                                  "neighbours this close along the chained registrations")

@@ -14,7 +14,8 @@ from stages.learning.labels import load_labels
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
 from stages.geometry.paircheck2d import calibrate_planar, failure_warning, reason_counts, uses_correlative
 
-VERSION = 4  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin
+VERSION = 5  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
+# 5: the null records likelihood and margin, both thresholds (null_thresholds.json)
 SECTIONS = ("verify",)
 
 RULES = {"min": np.min, "mean": np.mean, "median": np.median, "max": np.max}
@@ -71,7 +72,10 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
 
 
 def _main_planar(cfg: dict, inputs: dict[str, Path], out: Path, env) -> dict:
-    """2D laser scans: consecutive-scan links, local submaps, threshold from the mirror null (paircheck2d)."""
+    """2D laser scans: consecutive-scan links, local submaps, thresholds from the mirror null (paircheck2d).
+
+    eps.npy holds the threshold of the score column; null_thresholds.json those of the likelihood and the
+    margin (verify.null_score = both tests both)."""
     res = calibrate_planar(inputs["frames"], cfg, out, env.executor, env.progress)
     links = res["links"]
     if cfg["threshold_rule"] == "null":

@@ -1,6 +1,7 @@
 """Verify (contract): geometric check of each candidate pair; accept when it beats eps and the floors."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -8,9 +9,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
-from stages.geometry.paircheck2d import PlanarStore, failure_warning, reason_counts, uses_correlative
+from stages.geometry.paircheck2d import PlanarStore, failure_warning, null_rule, reason_counts, uses_correlative
 
-VERSION = 3  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose
+VERSION = 4  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+# 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -27,6 +29,16 @@ def accept_pairs(modality: str, ok: np.ndarray, score: np.ndarray, rmse: np.ndar
         threshold = np.maximum(eps_pair, float(min_inliers))
         accepted = ok & (score >= threshold)
     return accepted, threshold.astype(np.float32)
+
+
+def accept_planar_both(accepted: np.ndarray, likelihood: np.ndarray, likelihood_threshold: float,
+                       why: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """verify.null_score = both: a pair that passed on its margin must also reach the likelihood threshold
+    of the null. (accepted, reason of a rejection or "")."""
+    likely = np.asarray(likelihood, np.float64) >= likelihood_threshold
+    why = np.asarray(why, dtype=object).copy()
+    why[accepted & ~likely] = f"below likelihood threshold ({likelihood_threshold:.3f})"
+    return np.asarray(accepted, bool) & likely, why
 
 
 def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, score: np.ndarray,
@@ -80,6 +92,12 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             translation, eps_pair, min_fitness=0.0 if planar else cfg["min_fitness"], max_rmse=cfg["max_rmse"],
             max_translation=cfg["max_translation"], min_inliers=cfg["min_inliers"])
         why = np.where(accepted, "", "below threshold").astype(object)
+        if planar and cfg["threshold_rule"] == "null" and null_rule(cfg) == "both":
+            limit = json.loads((inputs["calibration"] / "null_thresholds.json").read_text())["likelihood"]
+            accepted, why = accept_planar_both(accepted, table.column("likelihood").to_numpy(zero_copy_only=False),
+                                               limit, why)
+            threshold_likelihood = np.full(len(accepted), limit, dtype=np.float32)
+            table = table.append_column("threshold_likelihood", pa.array(threshold_likelihood))
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
     fill = (reasons == "") & (why != "")
     reasons[fill] = why[fill]

@@ -269,3 +269,61 @@ def test_real_carmen_scans_get_a_usable_voxel():
     points = [s[0] for s in _parse_carmen_log(log)]
     derived = derive_settings(measure_scans(points), points)
     assert derived["planar"] and 0.05 < derived["voxel"] < 0.2 and derived["points_after_voxel"] > 80
+
+
+def test_null_score_both_rejects_a_pair_whose_likelihood_fails():
+    """verify.null_score = both: a pair passing on its margin but below the null's likelihood quantile is
+    rejected with that reason; one failing its margin stays rejected with its own reason."""
+    from stages.verify import accept_planar_both
+
+    margin_passed = np.array([True, True, False, True])
+    likelihood = np.array([0.80, 0.50, 0.90, 0.70])
+    why = np.array(["", "", "below threshold", ""], dtype=object)
+    accepted, reasons = accept_planar_both(margin_passed, likelihood, 0.70, why)
+    assert accepted.tolist() == [True, False, False, True]  # 0.70 reaches the threshold
+    assert reasons[1].startswith("below likelihood threshold") and reasons[2] == "below threshold"
+    assert reasons[0] == reasons[3] == ""
+
+
+def test_null_score_both_in_the_stages(world, tmp_path):
+    """calibrate records both null thresholds; verify under null_score = both accepts exactly the pairs whose
+    margin and likelihood each reach their threshold, and records both per pair."""
+    from schemas.config import PipelineConfig
+    from stages import calibrate, ingest, verify
+    from stages.io.dataset import open_dataset
+
+    _, poses, scans = world
+    lines = [f"FLASER {len(r)} " + " ".join(f"{v:.3f}" for v in r) + f" {x} {y} {t} {x} {y} {t} {k} h {k}"
+             for k, ((x, y, t), r) in enumerate(zip(poses, scans))]
+    log = tmp_path / "synthetic.log.gz"
+    log.write_bytes(gzip.compress(("\n".join(lines) + "\n").encode()))
+    spec = open_dataset(log)
+    conf = PipelineConfig().model_dump()
+    conf["ingest"]["min_spacing"] = 0.0
+    conf["verify"].update(null_pairs=100, false_accept_rate=0.01, null_score="both")
+    frames, cal, ver = tmp_path / "frames", tmp_path / "cal", tmp_path / "ver"
+    for d in (frames, cal, ver):
+        d.mkdir()
+    ingest.main(conf, {}, frames, _env(spec))
+    summary = calibrate.main(conf, {"frames": frames}, cal, _env())
+    limits = json.loads((cal / "null_thresholds.json").read_text())
+    assert summary["null_score"] == "both" and summary["score"] == "margin"
+    assert summary["null_threshold_likelihood"] == pytest.approx(limits["likelihood"], abs=1e-4)
+    assert summary["null_threshold_margin"] == pytest.approx(limits["margin"], abs=1e-4)
+    assert summary["null_threshold"] == pytest.approx(limits["margin"], abs=1e-4)  # the score is the margin
+    assert set(summary["null_quantiles_likelihood"]) == set(summary["null_quantiles_margin"])
+    assert limits["likelihood"] > limits["margin"] > 0
+    n, half = len(poses), len(poses) // 2
+    pairs = np.array([(i, j) for i in range(0, half, 2) for j in range(half + 10, n, 4)])
+    pq.write_table(pa.table({"src": pairs[:, 0], "dst": pairs[:, 1],
+                             "feature_distance": np.zeros(len(pairs), np.float32)}), tmp_path / "candidates.parquet")
+    verify.main(conf, {"frames": frames, "candidates": tmp_path, "calibration": cal}, ver, _env())
+    t = pq.read_table(ver / "verified.parquet").to_pandas()
+    assert np.allclose(t.score, t.margin) and (t.likelihood[t.ok] >= t.margin[t.ok]).all()
+    margin_ok = t.ok & (t.margin >= t.threshold)
+    expected = margin_ok & (t.likelihood >= limits["likelihood"])
+    assert (t.accepted == expected).all() and t.accepted.any()
+    dropped = margin_ok & ~expected  # margin passed, likelihood did not
+    assert dropped.any(), "no pair on this log tests the likelihood condition"
+    assert t.reason[dropped].str.startswith("below likelihood threshold").all()
+    assert np.allclose(t.threshold_likelihood, limits["likelihood"])

@@ -138,8 +138,9 @@ def run_sharded(store: FrameStore, pairs: np.ndarray, verify_cfg: dict, shard_di
         tmp = names[k].with_suffix(".tmp")
         pq.write_table(table, tmp)
         tmp.replace(names[k])
-    tables = [pq.read_table(name, schema=CHECK_SCHEMA) for name in names]
-    return pa.concat_tables(tables) if tables else CHECK_SCHEMA.empty_table()
+    schema = getattr(store, "schema", CHECK_SCHEMA)  # a store may record more per pair (PlanarStore)
+    tables = [pq.read_table(name, schema=schema) for name in names]
+    return pa.concat_tables(tables) if tables else schema.empty_table()
 
 
 def pairs_array(src: np.ndarray, dst: np.ndarray) -> np.ndarray:

@@ -5,8 +5,10 @@ Calibrate registers consecutive scans (scan k+1 into scan k, correlative search 
 a local submap per frame, and scores a sample of pairs that cannot be revisits, each frame's submap against
 a *mirror image* of another frame's submap (the scene's statistics, but no rigid motion maps one onto the
 other); the acceptance threshold is the (1 - false_accept_rate) quantile of those scores. Verify searches
-the later frame's submap against the earlier frame's submap field. Submap checks score the margin of the
-found pose over the best other pose (submap_score); the consecutive-scan links score likelihood.
+the later frame's submap against the earlier frame's submap field. Every check records the mean likelihood
+at the found pose and the margin over the best other pose; submap checks score the margin or the likelihood
+(submap_score), and verify.null_score = both accepts a pair only when both beat their own null quantile; the
+consecutive-scan links score likelihood.
 
 Task dicts follow paircheck's FrameStore.tasks, so run_sharded shards, resumes and distributes the work.
 """
@@ -37,15 +39,37 @@ def is_planar(meta: dict) -> bool:
     return bool((meta.get("sensor_settings") or {}).get("planar"))
 
 
+PLANAR_COLUMNS = [("likelihood", pa.float32()), ("margin", pa.float32())]
+
+
+def planar_schema() -> pa.Schema:
+    """paircheck's CHECK_SCHEMA plus the planar check's likelihood and margin (0 where the check failed)."""
+    from stages.geometry.paircheck import CHECK_SCHEMA
+
+    schema = CHECK_SCHEMA
+    for name, kind in PLANAR_COLUMNS:
+        schema = schema.append(pa.field(name, kind))
+    return schema
+
+
+def null_rule(verify_cfg: dict) -> str:
+    """What the null rule compares with the null's quantiles: margin, likelihood or both (each its own)."""
+    return verify_cfg.get("null_score", "margin")
+
+
 def submap_score(verify_cfg: dict) -> str:
-    """What a submap check scores. Under the null rule: the margin, mean likelihood at the found pose minus that
-    at the best other pose of the search (correlative.match's second_likelihood). The CARMEN candidates that
+    """What a submap check scores (the score column). Under the null rule: the margin (also for null_score =
+    both, whose second test is the likelihood column), or the likelihood when null_score = likelihood. The
+    margin is the mean likelihood at the found pose minus that at the best other pose of the search
+    (correlative.match's second_likelihood). The CARMEN candidates that
     pass on likelihood alone but are wrong are corridors slid along their axis, symmetric rooms turned by 180
     degrees and small submaps that fit anywhere: all fit at several poses, a recognised place at one. On the
     full runs' candidates, at the mirror null's 0.002 quantile, the margin gave 98 % correct poses where the
     likelihood gave 64 % (csail) and 96 % (fhw), with more edges. The paper's eps rule compares candidates with
     the consecutive-scan links, scored by likelihood, so it keeps likelihood."""
-    return "margin" if verify_cfg.get("threshold_rule", "null") == "null" else "likelihood"
+    if verify_cfg.get("threshold_rule", "null") != "null" or null_rule(verify_cfg) == "likelihood":
+        return "likelihood"
+    return "margin"
 
 
 def uses_correlative(meta: dict, verify_cfg: dict) -> bool:
@@ -68,6 +92,7 @@ class PlanarStore:
         self.max_frames = int(verify_cfg.get("submap_max_frames", 0))
         self.submap_score = submap_score(verify_cfg)
         self.kind, self.mirror = "scan", False
+        self.schema = planar_schema()  # run_sharded reads the shards with it
         self.sub_offsets = self.sub_xy = None
         if calibration_dir is not None and (calibration_dir / "submap_offsets.npy").is_file():
             self.sub_offsets = np.load(calibration_dir / "submap_offsets.npy")
@@ -106,14 +131,13 @@ class PlanarStore:
 def check_planar_shard(task: dict) -> pa.Table:
     """Pairs (a, b): b's points (mirrored for the null) searched against a's field; the pose maps b into a.
 
-    score = mean likelihood of b's points at the found pose, or (task score "margin") that minus the mean
-    likelihood at the best other pose of the search; inliers = per mille of b's points within inlier_distance
-    of a's points."""
-    from stages.geometry.paircheck import CHECK_SCHEMA
-
+    likelihood = mean likelihood of b's points at the found pose, margin = that minus the mean likelihood at
+    the best other pose of the search; score = one of them (task score); inliers = per mille of b's points
+    within inlier_distance of a's points."""
     p = co.MatchParams(**task["match"])
     frames, fields, queries = task["frames"], {}, {}
-    rows = {name: [] for name in CHECK_SCHEMA.names}
+    schema = planar_schema()
+    rows = {name: [] for name in schema.names}
     for a, b in np.asarray(task["pairs"]).tolist():
         if abs(b - a) < task.get("min_gap", 0):
             res = {"ok": False, "reason": f"submaps share scans (|i - j| < {task['min_gap']})", "score": 0.0,
@@ -126,7 +150,7 @@ def check_planar_shard(task: dict) -> pa.Table:
             pts = co.mirrored(frames[b]) if task["mirror"] else frames[b]
             queries[b] = co.prepare_query(pts, p)
         _append(rows, a, b, co.match(queries[b], fields[a], p), task.get("score", "likelihood"))
-    return pa.table(rows, schema=CHECK_SCHEMA)
+    return pa.table(rows, schema=schema)
 
 
 def _append(rows: dict, a: int, b: int, res: dict, score: str) -> None:
@@ -134,8 +158,10 @@ def _append(rows: dict, a: int, b: int, res: dict, score: str) -> None:
     rows["dst"].append(b)
     rows["ok"].append(bool(res["ok"]))
     rows["reason"].append(res["reason"])
-    value = res["likelihood"] - (res.get("second_likelihood", 0.0) if score == "margin" else 0.0)
-    rows["score"].append(float(value))
+    margin = res["likelihood"] - res.get("second_likelihood", 0.0)
+    rows["likelihood"].append(float(res["likelihood"]))
+    rows["margin"].append(float(margin))
+    rows["score"].append(float(margin if score == "margin" else res["likelihood"]))
     rows["inliers"].append(int(round(1000 * res["score"])))  # share within inlier_distance, per mille
     rows["rmse"].append(float("nan"))
     rows["yaw"].append(float(res["yaw"]))
@@ -253,18 +279,30 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     submaps = PlanarStore(frames_dir, verify_cfg, out).using("submap", mirror=kind == "mirror")
     pairs = null_pairs(runs, NULL_NEAR_WINDOW, int(verify_cfg["null_pairs"]), NULL_SEED, kind)
     null = run_sharded(submaps, pairs, verify_cfg, out / "shards_null", executor, progress, f"null pairs ({kind})")
-    scores = np.where(null.column("ok").to_numpy(zero_copy_only=False),
-                      null.column("score").to_numpy(zero_copy_only=False), 0.0).astype(np.float32)
+    null_ok = null.column("ok").to_numpy(zero_copy_only=False)
+    values = {name: np.where(null_ok, null.column(name).to_numpy(zero_copy_only=False), 0.0).astype(np.float32)
+              for name in ("score", "likelihood", "margin")}
+    scores = values["score"]
     np.save(out / "null_scores.npy", scores)
-    threshold = null_threshold(scores, float(verify_cfg["false_accept_rate"]))
+    np.save(out / "null_likelihood.npy", values["likelihood"])
+    np.save(out / "null_margin.npy", values["margin"])
+    rate = float(verify_cfg["false_accept_rate"])
+    threshold = null_threshold(scores, rate)
+    thresholds = {name: null_threshold(values[name], rate) for name in ("likelihood", "margin")}
+    (out / "null_thresholds.json").write_text(json.dumps(thresholds))
     ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     linked = np.zeros(n, dtype=bool)
     src = links.column("src").to_numpy()
     linked[src[ok]] = True
     linked[src[ok] + 1] = True
-    summary.update(null=kind, score=submaps.submap_score, null_pairs=int(len(scores)), null_threshold=round(threshold, 4),
-                   null_quantiles={q: round(float(np.quantile(scores, q)), 4) for q in (0.5, 0.9, 0.99)}
-                   if len(scores) else {}, frames_unlinked=int((~linked).sum()), link_failures=reason_counts(links),
+    quantiles = {name: {q: round(float(np.quantile(v, q)), 4) for q in (0.5, 0.9, 0.99, 1.0 - rate)} if len(v) else {}
+                 for name, v in values.items()}
+    summary.update(null=kind, score=submaps.submap_score, null_score=null_rule(verify_cfg),
+                   null_pairs=int(len(scores)), null_threshold=round(threshold, 4), null_quantiles=quantiles["score"],
+                   null_threshold_likelihood=round(thresholds["likelihood"], 4),
+                   null_threshold_margin=round(thresholds["margin"], 4),
+                   null_quantiles_likelihood=quantiles["likelihood"], null_quantiles_margin=quantiles["margin"],
+                   frames_unlinked=int((~linked).sum()), link_failures=reason_counts(links),
                    sensor_settings=store.meta["sensor_settings"])
-    return {"links": links, "threshold": threshold, "null_scores": scores, "summary": summary,
+    return {"links": links, "threshold": threshold, "thresholds": thresholds, "null_scores": scores, "summary": summary,
             "failed_frames": int((~linked).sum()), "frames": n}
