@@ -35,8 +35,8 @@ WEIGHTS_FILE = "weights.pt"
 SPEC_FILE = "network.json"
 
 # ImageNet statistics: a common, harmless normalisation for RGB input.
-_RGB_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
-_RGB_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+RGB_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+RGB_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
 def default_device() -> str:
@@ -441,5 +441,5 @@ def panorama_to_input(images: np.ndarray) -> np.ndarray:
         batch = batch[None]
     if batch.ndim != 4 or batch.shape[-1] != 3:
         raise PipelineError(f"expected RGB panoramas (N, H, W, 3), got shape {batch.shape}", where="panorama")
-    scaled = (batch.astype(np.float32) / 255.0 - _RGB_MEAN) / _RGB_STD
+    scaled = (batch.astype(np.float32) / 255.0 - RGB_MEAN) / RGB_STD
     return np.ascontiguousarray(scaled.transpose(0, 3, 1, 2))

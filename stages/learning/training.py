@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from schemas.errors import PipelineError
-from stages.learning.nets import (_RGB_MEAN, _RGB_STD, atomic_write_bytes, backbone_of, load_into, load_state,
+from stages.learning.nets import (RGB_MEAN, RGB_STD, atomic_write_bytes, backbone_of, load_into, load_state,
                                   network_spec, roll_azimuth, roll_fraction, rotate_yaw, turn_images)
 from stages.learning.photometric import augment_light
 
@@ -170,7 +170,7 @@ def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator, back
     shift = torch.from_numpy(rng.integers(0, frames.shape[-1], size=count))
     frames = roll_azimuth(frames, shift.to(frames.device))
     # panoramas: another light and other clutter per frame, so a positive pair rarely shares them
-    return augment_light(frames, rng, _RGB_MEAN, _RGB_STD, light) if light > 0 else frames
+    return augment_light(frames, rng, RGB_MEAN, RGB_STD, light) if light > 0 else frames
 
 
 def _padded(rows: list[np.ndarray], width: int) -> tuple[np.ndarray, np.ndarray]:
