@@ -33,7 +33,8 @@ def build_model(modality: str, net: dict, input_shape: tuple[int, ...], bev: dic
     else:
         widths = net["image_widths"]
     return build_network(modality, tuple(widths), net["clusters"], net["out_dim"], input_shape=input_shape,
-                         yaw_orbit=net["yaw_orbit"], backbone=net["backbone"], bev=bev, image_norm=net["image_norm"])
+                         yaw_orbit=net["yaw_orbit"], backbone=net["backbone"], bev=bev, image_norm=net["image_norm"],
+                         pooling=net["pooling"])
 
 
 def bev_inputs(frames_dir: Path, meta: dict, net: dict) -> tuple[np.ndarray, dict]:

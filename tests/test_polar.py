@@ -51,10 +51,11 @@ def test_channels_of_3d_and_2d_scans():
     assert np.all(polar_image(np.zeros((0, 3)), RINGS, SECTORS, 1.0, 50.0) == 0)
 
 
-def test_descriptor_is_invariant_to_any_whole_sector_turn():
+@pytest.mark.parametrize("pooling", ["netvlad", "fourier"])
+def test_descriptor_is_invariant_to_any_whole_sector_turn(pooling):
     torch.manual_seed(0)
     model = build_network("lidar", (8, 16, 32), clusters=4, out_dim=16, input_shape=(POLAR_CHANNELS, RINGS, SECTORS),
-                          backbone="polar")
+                          backbone="polar", pooling=pooling)
     assert backbone_of(model) == "polar"
     cloud = _cloud(np.random.default_rng(3))
     images = [polar_image(_turn(cloud, k * 2 * np.pi / SECTORS), RINGS, SECTORS, 1.0, 50.0) for k in (0, 1, 5, 18, 29)]
@@ -76,6 +77,7 @@ def test_descriptor_is_invariant_to_any_whole_sector_turn():
     assert (d[0] - other[0]).norm() > 1e-2  # another place is another descriptor
     rebuilt = network_from_spec(network_spec(model))
     assert backbone_of(rebuilt) == "polar" and rebuilt.input_shape == model.input_shape
+    assert rebuilt.pooling == pooling
 
 
 def test_roll_fraction_interpolates_between_whole_rolls():
@@ -96,3 +98,6 @@ def test_polar_backbone_needs_an_image_shape():
         build_network("lidar", (8,), 4, 16, input_shape=(64, 3), backbone="polar")
     with pytest.raises(PipelineError, match="backbone"):
         build_network("lidar", (8,), 4, 16, input_shape=(64, 3), backbone="bev")
+    with pytest.raises(PipelineError, match="pooling"):
+        build_network("lidar", (8,), 4, 16, input_shape=(POLAR_CHANNELS, RINGS, SECTORS), backbone="polar",
+                      pooling="max")

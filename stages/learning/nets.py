@@ -28,6 +28,7 @@ from schemas.errors import PipelineError
 from stages.learning.photometric import standardise_per_image
 
 MODALITIES = ("lidar", "panorama")
+POOLINGS = ("netvlad", "fourier")  # of the cylinder networks (polar LiDAR / 2D laser, panoramas)
 DEFAULT_LIDAR_POINTS = 1024  # points per cloud fed to PointNetVLAD
 DEFAULT_PANORAMA_HW = (64, 256)  # network input size of panoramas (W = azimuth)
 SPEC_VERSION = 1
@@ -80,6 +81,26 @@ class _DescriptorHead(nn.Module):
 
     def forward(self, local: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.spread(self.project(self.vlad(local))), dim=1)
+
+
+class FourierHead(nn.Module):
+    """Azimuth-spectrum pooling of a cylinder feature map (B, C, H, W) -> (B, out_dim) unit descriptors: the
+    magnitudes of the first `frequencies` terms of the DFT along W, per channel and row, then a linear
+    projection, batch standardisation and L2 normalisation (as DiSCO, Xu et al., RA-L 2021, does for polar BEV
+    features). |DFT| is invariant to any circular shift along W, so a turn of the sensor changes nothing, yet
+    unlike NetVLAD's orderless pooling it keeps how the features are laid out around the sensor, as Scan
+    Context's column-aligned comparison does."""
+
+    def __init__(self, dim: int, rows: int, width: int, out_dim: int, frequencies: int = 16):
+        super().__init__()
+        self.frequencies = max(1, min(int(frequencies), width // 2 + 1))
+        self.project = nn.Linear(dim * rows * self.frequencies, out_dim)
+        self.spread = nn.BatchNorm1d(out_dim, affine=False)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        spectrum = torch.fft.rfft(features, dim=-1, norm="forward")[..., :self.frequencies].abs()
+        spectrum = F.normalize(spectrum.flatten(1), dim=1)
+        return F.normalize(self.spread(self.project(spectrum)), dim=1)
 
 
 class PointNetVLAD(nn.Module):
@@ -149,9 +170,12 @@ class CylinderNetVLAD(nn.Module):
 
     def __init__(self, widths: tuple[int, ...] = (16, 32, 64, 128), clusters: int = 16, out_dim: int = 256,
                  input_shape: tuple[int, ...] | None = None, azimuth_stride: int = 2, modality: str = "panorama",
-                 image_norm: str = "dataset"):
+                 image_norm: str = "dataset", pooling: str = "netvlad"):
         super().__init__()
+        if pooling not in POOLINGS:
+            raise PipelineError(f"unknown pooling {pooling!r}; expected one of {POOLINGS}", where="net.pooling")
         self.modality = modality
+        self.pooling = pooling
         self.image_norm = image_norm
         self.widths = tuple(int(w) for w in widths)
         self.clusters = int(clusters)
@@ -167,23 +191,31 @@ class CylinderNetVLAD(nn.Module):
                        CircularConv2d(width, width, stride=1), nn.BatchNorm2d(width), nn.ReLU(inplace=True)]
             channels = width
         self.cnn = nn.Sequential(*layers)
-        self.head = _DescriptorHead(channels, self.clusters, self.out_dim)
+        if pooling == "fourier":
+            rows, width = self.input_shape[1], self.input_shape[2]
+            for _ in self.widths:  # the map's size after each stride-2 (rows) / azimuth_stride (columns) layer
+                rows, width = (rows - 1) // 2 + 1, (width - 1) // self.azimuth_stride + 1
+            self.head = FourierHead(channels, rows, width, self.out_dim)
+        else:
+            self.head = _DescriptorHead(channels, self.clusters, self.out_dim)
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
-        """CNN feature map (B, C, H / stride, W / stride) before NetVLAD."""
+        """CNN feature map (B, C, H / stride, W / stride) before pooling."""
         if self.image_norm == "per_image":  # exposure and white balance of the whole image removed
             images = standardise_per_image(images)
         return self.cnn(images)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.head(self.features(images).flatten(2))
+        features = self.features(images)
+        return self.head(features if self.pooling == "fourier" else features.flatten(2))
 
 
 def PanoramaNetVLAD(widths: tuple[int, ...] = (16, 32, 64, 128), clusters: int = 16, out_dim: int = 256,
-                    input_shape: tuple[int, ...] | None = None, image_norm: str = "dataset") -> CylinderNetVLAD:
+                    input_shape: tuple[int, ...] | None = None, image_norm: str = "dataset",
+                    pooling: str = "netvlad") -> CylinderNetVLAD:
     """The panorama network: CylinderNetVLAD on (3, H, W) RGB, stride 2 along the azimuth."""
     return CylinderNetVLAD(widths, clusters, out_dim, input_shape, azimuth_stride=2, modality="panorama",
-                           image_norm=image_norm)
+                           image_norm=image_norm, pooling=pooling)
 
 
 class LiftC4(nn.Module):
@@ -282,7 +314,8 @@ def backbone_of(model: nn.Module) -> str:
 
 def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim: int,
                   input_shape: tuple[int, ...] | None = None, yaw_orbit: int = 1,
-                  backbone: str = "pointnetvlad", bev: dict | None = None, image_norm: str = "dataset") -> nn.Module:
+                  backbone: str = "pointnetvlad", bev: dict | None = None, image_norm: str = "dataset",
+                  pooling: str = "netvlad") -> nn.Module:
     """A fresh network; its initial weights come from torch's global seed (torch.manual_seed before).
     LiDAR: backbone "pointnetvlad" on (P, 3) points, "polar" on (C, rings, sectors) polar images or "bev" on
     (C, cells, cells) bird's-eye-view images (`bev`: their radius and voxel, see BEVNetVLAD)."""
@@ -297,7 +330,8 @@ def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim
         if not input_shape or len(input_shape) != 3:
             raise PipelineError(f"the polar backbone needs input_shape (C, rings, sectors), got {input_shape}",
                                 where="net.backbone")
-        return CylinderNetVLAD(tuple(widths), clusters, out_dim, input_shape, azimuth_stride=1, modality="lidar")
+        return CylinderNetVLAD(tuple(widths), clusters, out_dim, input_shape, azimuth_stride=1, modality="lidar",
+                               pooling=pooling)
     if modality == "lidar" and backbone == "bev":
         if not input_shape or len(input_shape) != 3:
             raise PipelineError(f"the bev backbone needs input_shape (C, cells, cells), got {input_shape}",
@@ -305,7 +339,7 @@ def build_network(modality: str, widths: tuple[int, ...], clusters: int, out_dim
         return BEVNetVLAD(tuple(widths), clusters, out_dim, input_shape, **(bev or {}))
     if modality == "lidar":
         raise PipelineError(f"unknown backbone {backbone!r}; expected one of {BACKBONES}", where="net.backbone")
-    return PanoramaNetVLAD(tuple(widths), clusters, out_dim, input_shape, image_norm=image_norm)
+    return PanoramaNetVLAD(tuple(widths), clusters, out_dim, input_shape, image_norm=image_norm, pooling=pooling)
 
 
 def network_spec(model: nn.Module) -> dict[str, Any]:
@@ -320,6 +354,8 @@ def network_spec(model: nn.Module) -> dict[str, Any]:
         spec.update(backbone="bev", bev={"radius": model.radius, "voxel": model.voxel})
     if getattr(model, "image_norm", "dataset") != "dataset":
         spec["image_norm"] = model.image_norm
+    if getattr(model, "pooling", "netvlad") != "netvlad":
+        spec["pooling"] = model.pooling
     return spec
 
 
@@ -328,7 +364,8 @@ def network_from_spec(spec: dict[str, Any]) -> nn.Module:
         return build_network(spec["modality"], tuple(int(w) for w in spec["widths"]), int(spec["clusters"]),
                              int(spec["out_dim"]), tuple(int(s) for s in spec.get("input_shape") or ()) or None,
                              yaw_orbit=int(spec.get("yaw_orbit", 1)), backbone=spec.get("backbone", "pointnetvlad"),
-                             bev=spec.get("bev"), image_norm=spec.get("image_norm", "dataset"))
+                             bev=spec.get("bev"), image_norm=spec.get("image_norm", "dataset"),
+                             pooling=spec.get("pooling", "netvlad"))
     except (KeyError, TypeError, ValueError) as exc:
         raise PipelineError(f"invalid network spec ({type(exc).__name__}: {exc})", where=SPEC_FILE) from exc
 
