@@ -92,10 +92,10 @@ class NetConfig(Section):
         "sideways offset is a shift of the image); pointnetvlad = PointNetVLAD on points (with yaw_orbit)")
     polar_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="polar backbone CNN channel widths")
     pooling: Literal["netvlad", "fourier"] = Field(
-        "netvlad", description="polar backbone and panoramas: how the circular CNN's feature map becomes one "
-        "descriptor; netvlad = NetVLAD over all cells in any order; fourier = the magnitudes of the first 16 "
-        "terms of its DFT around the azimuth per channel and row (as DiSCO: invariant to any turn, keeps the "
-        "layout around the sensor)")
+        "fourier", description="polar backbone and panoramas: how the circular CNN's feature map becomes one "
+        "descriptor; fourier = the magnitudes of the first 16 terms of its DFT around the azimuth per channel and "
+        "row (as DiSCO: invariant to any turn, keeps the layout around the sensor); netvlad = NetVLAD over all "
+        "cells in any order (before issue 13's fourier pooling)")
     bev_widths: list[int] = Field([8, 16, 32, 64], min_length=1, description="bev backbone: C4 group-convolution "
                                   "widths (each x 4 orientations), a 2x2 max-pool between them")
     bev_cells: int = Field(64, ge=2, description="bev backbone input: cells per side of the square image (divisible "
