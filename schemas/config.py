@@ -91,6 +91,9 @@ class NetConfig(Section):
         "CNN + NetVLAD on a bird's-eye-view image (exactly invariant to quarter turns; equal cells, so a "
         "sideways offset is a shift of the image); pointnetvlad = PointNetVLAD on points (with yaw_orbit)")
     polar_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="polar backbone CNN channel widths")
+    polar_shift_m: float = Field(0.0, ge=0, description="metres; polar backbone, with train.augment: each image "
+                                 "also moves by up to this far in a random direction (resampled from the polar "
+                                 "cells; the other lane of a road is 2-4 m across); 0 = turns only")
     pooling: Literal["netvlad", "fourier"] = Field(
         "fourier", description="polar backbone and panoramas: how the circular CNN's feature map becomes one "
         "descriptor; fourier = the magnitudes of the first 16 terms of its DFT around the azimuth per channel and "

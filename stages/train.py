@@ -13,7 +13,7 @@ import numpy as np
 from stages.learning.labels import load_labels
 
 VERSION = 1
-SECTIONS = ("train", "net")
+SECTIONS = ("train", "net", "ingest")  # ingest: the polar rings' range, for net.polar_shift_m
 
 
 def epoch_seed(seed: int, epoch: int) -> int:
@@ -75,7 +75,9 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                         negatives_per_query=cfg["negatives_per_query"], margin=cfg["margin"],
                         augment=cfg["augment"], seed=seed, device=env.device, progress=env.progress,
                         bev_shift=net["bev_shift_m"] / net["bev_radius"] if bev is not None else 0.0,
-                        light=cfg["augment_light"])
+                        light=cfg["augment_light"],
+                        polar_shift=(net["polar_shift_m"], conf["ingest"]["min_range"], conf["ingest"]["max_range"])
+                        if modality == "lidar" and net["backbone"] == "polar" else None)
     save_checkpoint(out / "checkpoint.pt", model, optimizer, {"epoch": env.epoch, "seed": conf["seed"]})
     (out / "network.json").write_text(json.dumps(network_spec(model), indent=2))
     descriptors = embed(model, data, batch_size=cfg["embed_batch"], device=env.device, progress=env.progress)

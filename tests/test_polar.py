@@ -101,3 +101,24 @@ def test_polar_backbone_needs_an_image_shape():
     with pytest.raises(PipelineError, match="pooling"):
         build_network("lidar", (8,), 4, 16, input_shape=(POLAR_CHANNELS, RINGS, SECTORS), backbone="polar",
                       pooling="max")
+
+
+def test_shift_polar_moves_the_content_as_a_step_of_the_sensor_would():
+    from stages.learning.nets import shift_polar
+
+    rng = np.random.default_rng(4)
+    pole = np.c_[rng.normal(12.0, 0.05, 200), rng.normal(3.0, 0.05, 200), rng.uniform(0, 4, 200)]
+    image = torch.from_numpy(polar_image(pole, RINGS, SECTORS, 1.0, 50.0))[None]
+    for step in ((0.0, 6.0), (6.0, 4.0), (5.0, -9.0)):  # the pole stays far: near the sensor cells are coarse
+        moved = pole.copy()
+        moved[:, :2] += step
+        expected = polar_image(moved, RINGS, SECTORS, 1.0, 50.0)[0]
+        got = shift_polar(image, torch.tensor([step], dtype=torch.float32), 1.0, 50.0)[0, 0].numpy()
+        ring, sector = np.argwhere(expected > 0)[0]
+        hits = np.argwhere(got > 0)
+        assert len(hits) >= 1
+        sector_gap = np.minimum(np.abs(hits[:, 1] - sector), SECTORS - np.abs(hits[:, 1] - sector))
+        assert np.all(np.abs(hits[:, 0] - ring) <= 1) and np.all(sector_gap <= 1), (step, hits, ring, sector)
+        assert not np.array_equal(got, image[0, 0].numpy())  # it did move
+    unmoved = shift_polar(image, torch.zeros(1, 2), 1.0, 50.0)
+    assert torch.equal(unmoved, image)

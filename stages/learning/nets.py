@@ -455,6 +455,24 @@ def roll_fraction(images: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     return base * (1 - frac) + roll_azimuth(base, torch.ones_like(whole).long()) * frac
 
 
+def shift_polar(images: torch.Tensor, shift: torch.Tensor, min_range: float, max_range: float) -> torch.Tensor:
+    """Move the content of polar images (B, C, rings, sectors) by `shift` (B, 2) metres along the sensor's
+    (x, y): the sensor stood that far the other way (without the occlusions a real step changes). Each cell
+    takes the nearest cell of where its centre came from; what came from outside the rings is empty."""
+    batch, _, rings, sectors = images.shape
+    width = (max_range - min_range) / rings
+    device, dtype = images.device, images.dtype
+    radius = min_range + (torch.arange(rings, device=device, dtype=dtype) + 0.5) * width
+    azimuth = (torch.arange(sectors, device=device, dtype=dtype) + 0.5) * (2 * np.pi / sectors)
+    x = radius[:, None] * torch.cos(azimuth)[None, :] - shift[:, 0, None, None].to(dtype)
+    y = radius[:, None] * torch.sin(azimuth)[None, :] - shift[:, 1, None, None].to(dtype)
+    ring = (torch.hypot(x, y) - min_range) / width - 0.5  # cell-centre coordinates of the source
+    sector = torch.remainder(torch.atan2(y, x) * (sectors / (2 * np.pi)) - 0.5, sectors)
+    padded = torch.cat([images[..., -1:], images, images[..., :1]], dim=-1)  # the azimuth wraps
+    grid = torch.stack([(sector + 1) / (sectors + 1) * 2 - 1, ring / max(rings - 1, 1) * 2 - 1], dim=-1)
+    return F.grid_sample(padded, grid, mode="nearest", padding_mode="zeros", align_corners=True)
+
+
 def turn_images(images: torch.Tensor, angle: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
     """Turn square images (B, C, H, W) about their centre by `angle` (B,) radians, bilinearly, zeros outside:
     a BEV image of the sensor turned by that angle (up to resampling); `shift` (B, 2) then moves the content

@@ -18,7 +18,7 @@ from torch import nn
 
 from schemas.errors import PipelineError
 from stages.learning.nets import (RGB_MEAN, RGB_STD, atomic_write_bytes, backbone_of, load_into, load_state,
-                                  network_spec, roll_azimuth, roll_fraction, rotate_yaw, turn_images)
+                                  network_spec, roll_azimuth, roll_fraction, rotate_yaw, shift_polar, turn_images)
 from stages.learning.photometric import augment_light
 
 # Sizes measured to train one epoch over 2,000 frames in well under 60 s on 2 CPU cores (bench/bench_train.py).
@@ -151,19 +151,28 @@ def _to_tensor(batch: np.ndarray, device: str) -> torch.Tensor:
     return torch.from_numpy(np.array(batch, dtype=np.float32)).to(device)  # a writable copy of the memmap rows
 
 
+def _disc(rng: np.random.Generator, count: int, radius: float) -> torch.Tensor:
+    """(count, 2) steps uniform over the disc of that radius."""
+    way = rng.uniform(0.0, 2.0 * math.pi, size=count)
+    step = radius * np.sqrt(rng.uniform(0.0, 1.0, size=count))
+    return torch.from_numpy(np.stack([step * np.cos(way), step * np.sin(way)], 1).astype(np.float32))
+
+
 def _augment(frames: torch.Tensor, modality: str, rng: np.random.Generator, backbone: str = "",
-             bev_shift: float = 0.0, light: float = 0.0) -> torch.Tensor:
+             bev_shift: float = 0.0, light: float = 0.0, polar_shift: tuple[float, float, float] | None = None
+             ) -> torch.Tensor:
     count = frames.shape[0]
     if backbone == "bev":  # BEV images: a turn by any angle (the network is exact at quarter turns only), and a
         # step of up to bev_shift (fraction of the half-width) in any direction: the other lane of a road
         angle = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, size=count).astype(np.float32))
-        way = rng.uniform(0.0, 2.0 * math.pi, size=count)
-        step = bev_shift * np.sqrt(rng.uniform(0.0, 1.0, size=count))  # uniform over the disc
-        shift = torch.from_numpy(np.stack([step * np.cos(way), step * np.sin(way)], 1).astype(np.float32))
+        shift = _disc(rng, count, bev_shift)
         return turn_images(frames, angle.to(frames.device), shift.to(frames.device))
     if frames.ndim == 4 and modality == "lidar":  # polar images: a turn by any fraction of the sectors
         shift = torch.from_numpy(rng.uniform(0.0, frames.shape[-1], size=count).astype(np.float32))
-        return roll_fraction(frames, shift.to(frames.device))
+        frames = roll_fraction(frames, shift.to(frames.device))
+        if polar_shift is not None and polar_shift[0] > 0:  # and a step sideways: the other lane of a road
+            frames = shift_polar(frames, _disc(rng, count, polar_shift[0]).to(frames.device), *polar_shift[1:])
+        return frames
     if modality == "lidar":
         yaw = torch.from_numpy(rng.uniform(0.0, 2.0 * math.pi, size=count).astype(np.float32))
         return rotate_yaw(frames, yaw.to(frames.device))
@@ -186,14 +195,16 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
                 pos_indptr: np.ndarray, pos_indices: np.ndarray, nonneg_indptr: np.ndarray,
                 nonneg_indices: np.ndarray, *, modality: str, queries_per_batch: int, positives_per_query: int,
                 negatives_per_query: int, margin: float, augment: bool, seed: int, device: str = "cpu",
-                progress: Callable | None = None, bev_shift: float = 0.0, light: float = 0.0) -> dict[str, Any]:
+                progress: Callable | None = None, bev_shift: float = 0.0, light: float = 0.0,
+                polar_shift: tuple[float, float, float] | None = None) -> dict[str, Any]:
     """One pass over every frame that has a positive, as a query, in a seeded random order.
 
     inputs (N, P, 3) lidar or (N, 3, H, W) panorama float32, possibly an np.memmap (read batch by batch).
     Positives of i: pos_indices[pos_indptr[i]:pos_indptr[i+1]]; nonneg likewise (temporal exclusion zone
     plus positives); a valid negative of i is any other frame not in nonneg(i). Per batch the unique frames
     are embedded in one forward and the tuples index that embedding. bev_shift: with augment, BEV images also
-    step by up to this fraction of their half-width."""
+    step by up to this fraction of their half-width; polar_shift (metres, min_range, max_range of the rings):
+    with augment, polar images also step by up to that many metres in a random direction."""
     started = time.perf_counter()
     _frame_shape(modality, inputs)
     n_frames = int(inputs.shape[0])
@@ -233,7 +244,7 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
 
         frames = _to_tensor(inputs[unique], device)
         if augment:
-            frames = _augment(frames, modality, rng, backbone_of(model), bev_shift, light)
+            frames = _augment(frames, modality, rng, backbone_of(model), bev_shift, light, polar_shift)
         embedding = model(frames)
         frames_embedded += len(unique)
 
