@@ -39,7 +39,9 @@ SECTION_INTRO = {
                 "with 0 < |i-j| <= window and negatives those with |i-j| > negative_factor * window (frames "
                 "of another run are always negatives). `supervised` uses `ground_truth` radii instead. "
                 "`negative_radius` must be >= `positive_radius`.",
-    "net": "The descriptor network: PointNet + NetVLAD for point clouds, a small CNN + NetVLAD for panoramas.",
+    "net": "The descriptor network: for LiDAR and 2D laser a circular CNN on polar images (or a BEV CNN, or "
+           "PointNetVLAD on points); for panoramas the same circular CNN; the circular CNNs pool by the azimuth "
+           "spectrum (fourier) or NetVLAD.",
     "train": "One training epoch: lazy triplet loss over (query, positives, negatives) tuples, Adam.",
     "expand": "+F, first half: feature neighbours closer than the frame's temporal neighbours (tau_i) become "
               "candidates for verification.",

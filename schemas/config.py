@@ -82,14 +82,15 @@ class TemporalConfig(Section):
 
 class NetConfig(Section):
     out_dim: int = Field(256, ge=8, description="descriptor dimension D")
-    clusters: int = Field(16, ge=2, description="NetVLAD clusters")
+    clusters: int = Field(16, ge=2, description="NetVLAD clusters (pointnetvlad, bev, and net.pooling = netvlad)")
     point_widths: list[int] = Field([32, 64, 128], min_length=1, description="PointNet per-point MLP widths")
     image_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="panorama CNN channel widths")
     backbone: Literal["polar", "bev", "pointnetvlad"] = Field(
-        "polar", description="LiDAR / 2D laser: polar = the panoramas' circular CNN + NetVLAD on a rings x sectors "
-        "polar image of each scan (exactly invariant to a turn by whole sectors); bev = a C4 rotation-equivariant "
-        "CNN + NetVLAD on a bird's-eye-view image (exactly invariant to quarter turns; equal cells, so a "
-        "sideways offset is a shift of the image); pointnetvlad = PointNetVLAD on points (with yaw_orbit)")
+        "polar", description="LiDAR / 2D laser: polar = the panoramas' circular CNN (pooled by net.pooling) on a "
+        "rings x sectors polar image of each scan (exactly invariant to a turn by whole sectors); bev = a C4 "
+        "rotation-equivariant CNN + NetVLAD on a bird's-eye-view image (exactly invariant to quarter turns; equal "
+        "cells, so a sideways offset is a shift of the image); pointnetvlad = PointNetVLAD on points (with "
+        "yaw_orbit)")
     polar_widths: list[int] = Field([16, 32, 64, 128], min_length=1, description="polar backbone CNN channel widths")
     polar_shift_m: float = Field(0.0, ge=0, description="metres; polar backbone, with train.augment: each image "
                                  "also moves by up to this far in a random direction (resampled from the polar "
