@@ -21,14 +21,19 @@ def accept_pairs(modality: str, ok: np.ndarray, score: np.ndarray, rmse: np.ndar
                  eps_pair: np.ndarray, *, min_fitness: float, max_rmse: float, max_translation: float,
                  min_inliers: int) -> tuple[np.ndarray, np.ndarray]:
     """(accepted, threshold used). A pair passes when its score is at least the frames' eps and the floor."""
-    eps_pair = np.nan_to_num(eps_pair, nan=np.inf)  # a frame whose temporal checks all failed accepts nothing
     if modality == "lidar":
-        threshold = np.maximum(eps_pair, min_fitness)
+        threshold = eps_threshold(eps_pair, min_fitness)
         accepted = ok & (score >= threshold) & (rmse <= max_rmse) & (translation <= max_translation)
     else:
-        threshold = np.maximum(eps_pair, float(min_inliers))
+        threshold = eps_threshold(eps_pair, min_inliers)
         accepted = ok & (score >= threshold)
     return accepted, threshold.astype(np.float32)
+
+
+def eps_threshold(eps_pair: np.ndarray, floor: float) -> np.ndarray:
+    """The paper's threshold of each pair: its frames' eps, at least `floor`. A frame whose temporal checks all
+    failed has no eps (nan) and accepts nothing."""
+    return np.maximum(np.nan_to_num(eps_pair, nan=np.inf), float(floor))
 
 
 def accept_planar_both(accepted: np.ndarray, likelihood: np.ndarray, likelihood_threshold: float,
@@ -50,8 +55,7 @@ def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, scor
     verify.panorama_pairs): revisits under another light score well below eps, and the views 5-10 m
     along the street from a revisit pass the inlier test too. panorama_threshold = tfvpr: eps alone."""
     ok, score = np.asarray(ok, bool), np.asarray(score, np.float64)
-    # as accept_pairs: a frame whose temporal checks all failed has no eps
-    eps = np.maximum(np.nan_to_num(eps_pair, nan=np.inf), float(cfg["min_inliers"])).astype(np.float32)
+    eps = eps_threshold(eps_pair, cfg["min_inliers"]).astype(np.float32)
     like_temporal = ok & (score >= eps)
     if cfg["panorama_threshold"] == "tfvpr":
         return like_temporal, eps, np.where(ok & ~like_temporal, "below threshold", "").astype(object)
