@@ -15,7 +15,7 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-VERSION = 1
+VERSION = 2  # 2: the empirical null beside the verification scores
 SECTIONS = ()
 STAGE_ROLE = "stage:"  # inputs "stage:<node id>": every node of the run, for its manifest (seconds, summary)
 CLOSURES_SHOWN = 6  # best and worst each
@@ -137,9 +137,18 @@ def _scores_section(out: Path, frames_dir: Path, inputs: dict, decisions) -> dic
         t = pq.read_table(calibration / "temporal_checks.parquet")
         groups.append(("temporal pairs (calibrate)", t.column("score").to_numpy(zero_copy_only=False),
                        np.zeros(0), t.column("ok").to_numpy(zero_copy_only=False)))
-    score = "inliers" if planar else "score (fitness)"
     notes = ["Thresholds are per pair (from the two frames' calibration); the lines mark their median and "
-             "5-95 % range. Temporal pairs are what calibrate measured the thresholds on (ok = registered)."]
+             "5-95 % range. Temporal pairs are what the paper's eps_i comes from (ok = registered)."]
+    manifest = calibration / "manifest.json" if calibration is not None else None
+    rule = json.loads(manifest.read_text())["summary"].get("threshold_rule") if manifest and manifest.is_file() else None
+    if rule == "null" and (calibration / "null_scores.npy").is_file():
+        null = np.load(calibration / "null_scores.npy")
+        threshold = float(np.nanmedian(np.load(calibration / "eps.npy")))
+        groups.append(("empirical null (calibrate)", null, np.array([threshold]), null >= threshold))
+        notes.append(f"verify.threshold_rule = null: the threshold ({threshold:.3g}) is the (1 - "
+                     f"verify.false_accept_rate) quantile of {len(null)} null pairs, which no rigid motion "
+                     "explains (accepted = would pass).")
+    score = "inliers" if planar else "score (fitness)"
     return {"heading": "Verification scores", "notes": notes, "images": [
         (run_figures.plot_score_histograms(out / "scores.png", groups, score), "scores against the thresholds")]}
 
