@@ -181,12 +181,13 @@ class VerifyConfig(Section):
         "correlative", description="2D laser scans: global correlative scan matching of local submaps "
         "(Olson 2009, Cartographer-style multi-resolution search over 360 degrees) or scan-to-scan ICP")
     threshold_rule: Literal["null", "tfvpr"] = Field(
-        "null", description="2D laser correlative check: null = accept above the (1 - false_accept_rate) "
-        "quantile of an empirical null (verify.null); tfvpr = the paper's eps_i from temporal neighbours. ICP "
-        "and panorama checks always use tfvpr")
+        "null", description="2D laser correlative and LiDAR ICP checks: null = accept above the (1 - "
+        "false_accept_rate) quantile of an empirical null (verify.null), one threshold per sequence; tfvpr = the "
+        "paper's eps_i from temporal neighbours, which turns away revisits from the other lane (README). "
+        "Panorama checks always use eps_i (verify.panorama_threshold)")
     null: Literal["mirror", "far"] = Field(
-        "mirror", description="threshold_rule = null: mirror = submaps against mirror images of others (no rigid "
-        "motion explains them; misses aliasing between look-alike rooms); far = frames far apart in time as "
+        "mirror", description="threshold_rule = null: mirror = submaps (2D) or scans (LiDAR) against mirror images "
+        "of others (no rigid motion explains them; misses aliasing between look-alike rooms); far = frames far apart in time as "
         "they are (holds the scene's aliasing, but also its true revisits, which raise the threshold)")
     false_accept_rate: float = Field(0.002, gt=0, lt=1, description="threshold_rule = null: share of null pairs "
                                      "allowed to pass (measured on CARMEN logs, bench/bench_pairs_carmen.py)")

@@ -5,6 +5,7 @@ for this frame (open street vs. cluttered yard). Computed once per run, not per 
 data and the check, not on the model."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -12,10 +13,11 @@ import pyarrow.parquet as pq
 
 from stages.learning.labels import load_labels
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
-from stages.geometry.paircheck2d import calibrate_planar, failure_warning, reason_counts, uses_correlative
+from stages.geometry.paircheck2d import (NULL_NEAR_WINDOW, NULL_SEED, calibrate_planar, failure_warning, null_pairs,
+                                         null_threshold, reason_counts, uses_correlative)
 
-VERSION = 5  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
-# 5: the null records likelihood and margin, both thresholds (null_thresholds.json)
+VERSION = 6  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
+# 5: the null records likelihood and margin, both thresholds (null_thresholds.json); 6: 3D LiDAR threshold from a mirror null
 SECTIONS = ("verify",)
 
 RULES = {"min": np.min, "mean": np.mean, "median": np.median, "max": np.max}
@@ -60,15 +62,45 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     eps = per_frame_thresholds(n, table.column("src").to_numpy(), table.column("dst").to_numpy(),
                                table.column("score").to_numpy(zero_copy_only=False), cfg["eps_rule"], ok=ok)
-    np.save(out / "eps.npy", eps)
     pq.write_table(table, out / "temporal_checks.parquet")
     counts = reason_counts(table)
     warning = failure_warning("calibrate", int(np.isnan(eps).sum()), n, counts)
     if warning:
         env.log.warning(warning)
-    return {"temporal_pairs": len(pairs), "ok_share": float(ok.mean()) if len(ok) else 0.0,
-            "eps_median": float(np.nanmedian(eps)) if np.isfinite(eps).any() else None,
-            "frames_uncalibrated": int(np.isnan(eps).sum()), "failures": counts}
+    summary = {"temporal_pairs": len(pairs), "ok_share": float(ok.mean()) if len(ok) else 0.0,
+               "eps_median": float(np.nanmedian(eps)) if np.isfinite(eps).any() else None,
+               "frames_uncalibrated": int(np.isnan(eps).sum()), "failures": counts, "threshold_rule": "tfvpr"}
+    if store.modality == "lidar" and cfg["threshold_rule"] == "null":
+        threshold, null_summary = lidar_null_threshold(store, inputs["frames"], cfg, out, env)
+        np.save(out / "eps_tfvpr.npy", eps)  # the paper's eps_i, kept for the report and the ablation
+        eps = np.full(n, threshold, dtype=np.float32)
+        summary.update(threshold_rule="null", **null_summary)
+    np.save(out / "eps.npy", eps)
+    return summary
+
+
+def lidar_null_threshold(store: FrameStore, frames_dir: Path, cfg: dict, out: Path, env) -> tuple[float, dict]:
+    """The ICP fitness a LiDAR pair must reach: the (1 - false_accept_rate) quantile of an empirical null.
+
+    Temporal neighbours score like the same place seen from the same lane, so the paper's eps_i turned
+    away most revisits from the other lane or heading (reverse:700: 27 % of the true candidates passed).
+    The null scores pairs that no rigid motion explains, with the same check: verify.null = mirror pairs
+    frames (half temporal neighbours, half far apart) with the mirror image of the second; far pairs frames
+    far apart in time as they are (the sequence's true revisits raise it)."""
+    runs = pq.read_table(frames_dir / "frames.parquet", columns=["run"]).column("run").to_numpy()
+    kind = cfg["null"]
+    pairs = null_pairs(runs, NULL_NEAR_WINDOW, int(cfg["null_pairs"]), NULL_SEED, kind)
+    checker = store.mirrored() if kind == "mirror" else store
+    null = run_sharded(checker, pairs, cfg, out / "shards_null", env.executor, env.progress, f"null pairs ({kind})")
+    scores = np.where(null.column("ok").to_numpy(zero_copy_only=False),
+                      null.column("score").to_numpy(zero_copy_only=False), 0.0).astype(np.float32)
+    np.save(out / "null_scores.npy", scores)
+    rate = float(cfg["false_accept_rate"])
+    threshold = max(null_threshold(scores, rate), float(cfg["min_fitness"]))
+    (out / "null_thresholds.json").write_text(json.dumps({"score": threshold}))
+    quantiles = {q: round(float(np.quantile(scores, q)), 4) for q in (0.5, 0.9, 0.99, 1.0 - rate)} if len(scores) else {}
+    return threshold, {"null": kind, "null_pairs": int(len(scores)), "null_threshold": round(threshold, 4),
+                       "null_quantiles": quantiles}
 
 
 def _main_planar(cfg: dict, inputs: dict[str, Path], out: Path, env) -> dict:

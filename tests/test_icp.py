@@ -218,3 +218,24 @@ def test_running_out_of_iterations_is_reported(monkeypatch):
     assert np.array_equal(cut_short["transform"], np.eye(4))
     enough = register_lidar_pair(src[0], src[1], dst[0], dst[1], [0.0], iterations=30, max_correspondence=0.5)
     assert enough["ok"], enough["reason"]
+
+
+def test_a_mirror_image_is_no_rigid_motion_of_the_scan():
+    """calibrate's empirical null (verify.null = mirror): a KITTI scan checked against the next scan scores
+    high; against that scan's mirror image (y -> -y), which keeps the street but no rigid motion makes it,
+    it scores well below. Mirroring touches only the second frame of each pair."""
+    from schemas.config import VerifyConfig
+    from stages.geometry.paircheck import check_params, check_shard
+
+    scans = [kitti_scan(i) for i in (0, 1)]
+    frames = {i: (xyz, normals, scan_context(xyz)) for i, (xyz, normals) in enumerate(scans)}
+
+    def score(mirror: bool) -> float:
+        task = {"modality": "lidar", "pairs": np.array([[0, 1]]), "frames": frames, "mirror": mirror,
+                "params": check_params(VerifyConfig().model_dump()), "image_size": None, "vertical_fov": None}
+        row = check_shard(task).to_pylist()[0]
+        return row["score"] if row["ok"] else 0.0
+
+    as_is, mirrored = score(False), score(True)
+    assert as_is > 0.9, as_is
+    assert mirrored < as_is - 0.15, (as_is, mirrored)

@@ -58,6 +58,12 @@ def test_run_writes_every_export(lidar_run):
     assert info["sensor_settings"]["planar"] is False and info["sensor_settings"]["median_range"] > 1.0
     assert "settings from the data" in (lidar_run / "report" / "report.html").read_text(encoding="utf-8")
     assert (lidar_run / "config.toml").is_file()
+    # 3D LiDAR, verify.threshold_rule = null: one fitness threshold for the sequence, from the mirror null
+    calibration = next((lidar_run / "cache" / "calibrate").glob("*/null_thresholds.json")).parent
+    threshold = json.loads((calibration / "null_thresholds.json").read_text())["score"]
+    null = np.load(calibration / "null_scores.npy")
+    assert len(null) >= 20 and 0.5 <= threshold <= 1.0 and (null > threshold).mean() <= 0.01
+    assert np.allclose(np.load(calibration / "eps.npy"), threshold)
 
 
 def test_rerun_reuses_every_stage_and_status_says_done(lidar_run, sim_lidar):

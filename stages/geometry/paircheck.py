@@ -26,6 +26,7 @@ class FrameStore:
         self.dir = frames_dir
         self.meta = json.loads((frames_dir / "meta.json").read_text())
         self.modality = self.meta["modality"]
+        self.mirror = False
         if self.modality == "lidar":
             self.offsets = np.load(frames_dir / "verify_offsets.npy")
             self.xyz = np.memmap(frames_dir / "verify_xyz.f32", dtype=np.float32, mode="r").reshape(-1, 3)
@@ -42,12 +43,21 @@ class FrameStore:
             return np.array(self.xyz[a:b]), np.array(self.normals[a:b]), np.array(self.sc[i])
         return np.array(self.kp_xy[a:b]), np.array(self.kp_desc[a:b])
 
+    def mirrored(self) -> "FrameStore":
+        """This store checking each pair's second frame against the mirror image of its cloud (y -> -y): the
+        scene's statistics, but no rigid motion maps one onto the other (calibrate's empirical null)."""
+        if self.modality != "lidar":
+            raise ValueError(f"a mirror null needs LiDAR clouds, not {self.modality}")
+        self.mirror = True
+        return self
+
     def tasks(self, pairs: np.ndarray, shard_pairs: int, params: dict) -> list[dict]:
         out = []
         for start in range(0, len(pairs), shard_pairs):
             shard = pairs[start:start + shard_pairs]
             frames = {int(i): self.frame(int(i)) for i in np.unique(shard)}
             out.append({"modality": self.modality, "pairs": shard, "frames": frames, "params": params,
+                        "mirror": self.mirror,
                         "image_size": self.meta.get("gray_size"), "vertical_fov": self.meta.get("vertical_fov")})
         return out
 
@@ -65,12 +75,17 @@ def check_shard(task: dict) -> pa.Table:
 
         from stages.geometry.icp import PreparedCloud, register_prepared, yaw_seeds_from_scan_context
 
-        prepared: dict[int, PreparedCloud] = {}  # a frame is in several pairs: cleaned and converted once
+        prepared: dict[tuple[int, bool], tuple] = {}  # a frame is in several pairs: cleaned and converted once
 
-        def cloud(i: int) -> PreparedCloud:
-            if i not in prepared:
-                prepared[i] = PreparedCloud(frames[i][0], frames[i][1])
-            return prepared[i]
+        def cloud(i: int, mirror: bool = False) -> tuple:
+            """(PreparedCloud, Scan Context) of frame i, or of its mirror image (y -> -y, sectors reversed)."""
+            if (i, mirror) not in prepared:
+                xyz, normals, sc = frames[i]
+                if mirror:
+                    flip = np.array([1.0, -1.0, 1.0], dtype=np.float32)
+                    xyz, normals, sc = xyz * flip, normals * flip, np.ascontiguousarray(sc[:, ::-1])
+                prepared[i, mirror] = (PreparedCloud(xyz, normals), sc)
+            return prepared[i, mirror]
 
         # open3d's ICP sums its normal equations in TBB reductions whose order depends on thread timing:
         # with several threads the same pair gives poses differing in the last bits from run to run, and a
@@ -85,8 +100,9 @@ def check_shard(task: dict) -> pa.Table:
     for a, b in pairs:
         a, b = int(a), int(b)
         if task["modality"] == "lidar":
-            seeds = yaw_seeds_from_scan_context(frames[b][2], frames[a][2], extra=params["yaw_seeds_extra"])
-            res = register_prepared(cloud(b), cloud(a), seeds, max_correspondence=params["max_correspondence"],
+            (source, sc_b), (target, sc_a) = cloud(b, bool(task.get("mirror"))), cloud(a)
+            seeds = yaw_seeds_from_scan_context(sc_b, sc_a, extra=params["yaw_seeds_extra"])
+            res = register_prepared(source, target, seeds, max_correspondence=params["max_correspondence"],
                                     iterations=params["icp_iterations"], min_points=params["min_points"])
             score, rmse, inliers = res.get("fitness", 0.0), res.get("rmse", np.nan), -1
         else:
