@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from statistics import NormalDist
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -14,7 +15,7 @@ import pyarrow.parquet as pq
 from stages.learning.labels import load_labels
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
 from stages.geometry.paircheck2d import (NULL_NEAR_WINDOW, NULL_SEED, calibrate_planar, failure_warning, null_pairs,
-                                         null_threshold, reason_counts, uses_correlative)
+                                         reason_counts, uses_correlative)
 
 VERSION = 6  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
 # 5: the null records likelihood and margin, both thresholds (null_thresholds.json); 6: 3D LiDAR threshold from a mirror null
@@ -92,15 +93,28 @@ def lidar_null_threshold(store: FrameStore, frames_dir: Path, cfg: dict, out: Pa
     pairs = null_pairs(runs, NULL_NEAR_WINDOW, int(cfg["null_pairs"]), NULL_SEED, kind)
     checker = store.mirrored() if kind == "mirror" else store
     null = run_sharded(checker, pairs, cfg, out / "shards_null", env.executor, env.progress, f"null pairs ({kind})")
-    scores = np.where(null.column("ok").to_numpy(zero_copy_only=False),
-                      null.column("score").to_numpy(zero_copy_only=False), 0.0).astype(np.float32)
+    ok = null.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    scores = np.where(ok, null.column("score").to_numpy(zero_copy_only=False), 0.0).astype(np.float32)
     np.save(out / "null_scores.npy", scores)
     rate = float(cfg["false_accept_rate"])
-    threshold = max(null_threshold(scores, rate), float(cfg["min_fitness"]))
+    centre, spread = normal_fit(scores[ok])
+    threshold = max(centre + spread * float(NormalDist().inv_cdf(1.0 - rate)), float(cfg["min_fitness"]))
     (out / "null_thresholds.json").write_text(json.dumps({"score": threshold}))
     quantiles = {q: round(float(np.quantile(scores, q)), 4) for q in (0.5, 0.9, 0.99, 1.0 - rate)} if len(scores) else {}
     return threshold, {"null": kind, "null_pairs": int(len(scores)), "null_threshold": round(threshold, 4),
-                       "null_quantiles": quantiles}
+                       "null_quantiles": quantiles, "null_normal_fit": [round(centre, 4), round(spread, 4)]}
+
+
+def normal_fit(scores: np.ndarray) -> tuple[float, float]:
+    """(centre, spread) of a normal fitted to the central part of the null's scores (median, half the
+    16-84 % range; Efron's empirical null). At a rate of 0.002 the empirical quantile rests on the 2-3
+    highest of 1,000 null pairs (lidar:300: 99.8th percentile 0.781, 99.9th 0.801, maximum 0.816); the
+    LiDAR null is close to normal (its 84th, 90th and 97.5th percentiles give spreads within 0.003 of each
+    other on lidar:300 and reverse:700). inf when no null pair was scored (nothing is accepted)."""
+    if len(scores) < 2:
+        return float("inf"), 0.0
+    lo, mid, hi = np.quantile(np.asarray(scores, np.float64), [0.16, 0.5, 0.84])
+    return float(mid), float(hi - lo) / 2.0
 
 
 def _main_planar(cfg: dict, inputs: dict[str, Path], out: Path, env) -> dict:

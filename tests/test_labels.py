@@ -123,3 +123,22 @@ def test_hnsw_path_agrees_with_exact_on_easy_data():
     exact, _ = knn(desc, 3, exact_max_frames=10_000)
     approx, _ = knn(desc, 3, exact_max_frames=10, chunk=64)
     assert (exact[:, 0] == approx[:, 0]).mean() > 0.95
+
+
+def test_lidar_null_threshold_from_a_normal_fit():
+    """calibrate's LiDAR threshold: a normal fitted to the centre of the null (median, half the 16-84 %
+    range), so a handful of outlying null pairs does not move it; no scored null pair accepts nothing."""
+    from statistics import NormalDist
+
+    from stages.calibrate import normal_fit
+
+    rng = np.random.default_rng(3)
+    scores = rng.normal(0.6, 0.07, 5000)
+    centre, spread = normal_fit(scores)
+    assert abs(centre - 0.6) < 0.005 and abs(spread - 0.07) < 0.005
+    outliers = np.concatenate([scores, np.full(10, 0.99)])  # 0.2 % of look-alike pairs at the top
+    assert abs(normal_fit(outliers)[0] - centre) < 0.002
+    assert abs(np.quantile(outliers, 0.998) - np.quantile(scores, 0.998)) > 0.05  # the raw quantile jumps
+    threshold = centre + spread * NormalDist().inv_cdf(0.998)
+    assert abs(threshold - (0.6 + 0.07 * 2.878)) < 0.02
+    assert normal_fit(np.zeros(0))[0] == float("inf")
