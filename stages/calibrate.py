@@ -1,8 +1,10 @@
-"""Calibrate: per-frame verification thresholds eps_i from frame i against its temporal neighbours.
+"""Calibrate: the verification thresholds, written as eps.npy (one per frame).
 
-Temporal neighbours are known to show the same place, so their scores say what "same place" scores like
-for this frame (open street vs. cluttered yard). Computed once per run, not per epoch: it depends on the
-data and the check, not on the model."""
+verify.threshold_rule = tfvpr: the paper's eps_i from frame i against its temporal neighbours, which are
+known to show the same place, so their scores say what "same place" scores like for this frame (open
+street vs. cluttered yard). null (the default for LiDAR and 2D laser): one threshold per sequence from an
+empirical null, pairs that no rigid motion explains scored by the same check. Computed once per run, not
+per epoch: it depends on the data and the check, not on the model."""
 from __future__ import annotations
 
 import json
