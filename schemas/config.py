@@ -225,6 +225,10 @@ class ConsistencyConfig(Section):
     odometry: Literal["auto", "dataset", "registrations"] = Field(
         "auto", description="auto = the dataset's own odometry when it has one (CARMEN, odometry.txt, ROS "
         "bags), else the chained registrations of consecutive frames (calibrate)")
+    odometry_min_fitness: float = Field(
+        0.5, ge=0, le=1, description="odometry = registrations, 3D LiDAR: a registration of nearby frames with "
+        "a lower ICP fitness is not used (kitti00:1500: one at 0.32 turned the chain by 171 degrees; every "
+        "other consecutive one scored 0.57 or more); frames with none left get a loose step (a gap)")
     odom_sigma_t: float = Field(0.05, gt=0, description="metres; odometry noise per frame step")
     odom_sigma_r: float = Field(0.01, gt=0, description="radians; odometry heading noise per frame step")
     odom_bias_r: float = Field(0.002, ge=0, description="radians per step of systematic heading drift PCM allows")

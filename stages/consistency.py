@@ -20,7 +20,7 @@ from schemas.errors import ConfigError
 from stages.geometry.posegraph import Noise, ate_rigid, chain_odometry, check_closures, relative_to_first
 from stages.learning.labels import load_labels
 
-VERSION = 1
+VERSION = 2  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry
 SECTIONS = ("consistency",)
 PLANAR_Z_TOLERANCE = 1e-3  # metres of z spread below which verification clouds count as 2D scans
 CLOSURES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("consistent", pa.bool_()),
@@ -36,9 +36,13 @@ def planar_scans(frames_dir: Path) -> bool:
     return float(z.max() - z.min()) < PLANAR_Z_TOLERANCE
 
 
-def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: np.ndarray
+def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: np.ndarray, min_fitness: float = 0.0
                 ) -> tuple[np.ndarray, str, np.ndarray]:
-    """(poses (N,4,4) in the first frame's coordinates, source name, (N,) frames without a registration)."""
+    """(poses (N,4,4) in the first frame's coordinates, source name, (N,) frames without a registration).
+
+    3D LiDAR registrations below min_fitness are left out: ICP reports the pose it ended at even when
+    little of the scan overlaps, and one such step turns the rest of the chain (2D laser links below
+    their floor are marked failed by calibrate already)."""
     n = len(runs)
     dataset_file = frames_dir / "odometry.npy"
     if choice in ("auto", "dataset") and dataset_file.is_file():
@@ -51,9 +55,12 @@ def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: n
                           where="consistency.odometry")
     checks = pq.read_table(calibration / "temporal_checks.parquet")
     rel = np.array(checks.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    poses, gaps = chain_odometry(n, checks.column("src").to_numpy(), checks.column("dst").to_numpy(), rel,
-                                 checks.column("ok").to_numpy(zero_copy_only=False), runs=runs,
-                                 max_gap=n)  # calibrate registered pairs up to temporal.window apart
+    ok = checks.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    lidar = json.loads((frames_dir / "meta.json").read_text())["modality"] == "lidar" and not planar_scans(frames_dir)
+    if lidar:
+        ok &= checks.column("score").to_numpy(zero_copy_only=False) >= min_fitness
+    poses, gaps = chain_odometry(n, checks.column("src").to_numpy(), checks.column("dst").to_numpy(), rel, ok,
+                                 runs=runs, max_gap=n)  # calibrate registered pairs up to temporal.window apart
     return poses, "registrations", gaps
 
 
@@ -63,7 +70,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     meta = json.loads((frames_dir / "meta.json").read_text())
     frames = pq.read_table(frames_dir / "frames.parquet")
     runs = frames.column("run").to_numpy().astype(np.int64)
-    odometry, source, gaps = odometry_of(cfg["odometry"], frames_dir, inputs.get("calibration"), runs)
+    odometry, source, gaps = odometry_of(cfg["odometry"], frames_dir, inputs.get("calibration"), runs,
+                                         cfg["odometry_min_fitness"])
     _, decisions = load_labels(inputs["labels"])
     accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
     src = accepted.column("src").to_numpy().astype(np.int64)

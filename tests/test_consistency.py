@@ -214,3 +214,37 @@ def test_the_plan_has_a_consistency_node_before_export_when_closures_are_verifie
         last_merge = [i for i in ids if i.startswith("merge@")][-1]
         assert node.deps == {"frames": "ingest", "calibration": "calibrate", "labels": last_merge}
         assert ids.index("consistency") < ids.index("export")
+
+
+def test_weak_lidar_registrations_are_no_odometry(tmp_path):
+    """3D LiDAR: a registration below consistency.odometry_min_fitness (ICP's pose of a scan it barely
+    overlaps, here turned by 171 degrees, as one was on kitti00:1500) does not turn the chained odometry;
+    the frame with no other registration becomes a gap that repeats the previous pose."""
+    n = 12
+    frames_dir, calib = tmp_path / "ingest", tmp_path / "calibrate"
+    frames_dir.mkdir(), calib.mkdir()
+    (frames_dir / "meta.json").write_text(json.dumps({"modality": "lidar"}))
+    xyz = np.random.default_rng(0).normal(size=(50, 3)).astype(np.float32)  # a 3D cloud: z spread
+    xyz.tofile(frames_dir / "verify_xyz.f32")
+    step = se2(2.5, 0.0, 0.0)  # driving straight, 2.5 m a frame
+    flipped = se2(2.4, 0.3, np.radians(171))
+    rows = {name: [] for name in CHECK_SCHEMA.names}
+    for i in range(n - 1):
+        for gap in (1, 2):
+            if i + gap >= n:
+                continue
+            weak = i + gap == 6  # every registration into frame 6 barely overlaps and is turned around
+            rel = flipped if weak else np.linalg.matrix_power(step, gap)
+            for name, value in (("src", i), ("dst", i + gap), ("ok", True), ("reason", ""),
+                                ("score", 0.32 if weak else 0.85), ("rmse", 0.2), ("inliers", -1), ("yaw", 0.0)):
+                rows[name].append(value)
+            rows["relative_pose"].append(rel.reshape(16))
+    pq.write_table(pa.table(rows, schema=CHECK_SCHEMA), calib / "temporal_checks.parquet")
+    runs = np.zeros(n, np.int64)
+    heading = lambda poses: np.degrees(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))  # noqa: E731
+    poses, source, gaps = consistency.odometry_of("registrations", frames_dir, calib, runs, min_fitness=0.5)
+    assert source == "registrations" and gaps.tolist() == [i == 6 for i in range(n)]
+    assert np.abs(heading(poses)).max() < 1e-6
+    assert np.allclose(poses[-1][:2, 3], [2.5 * (n - 2), 0.0])  # one step lost at the gap, none turned
+    turned, _, gaps = consistency.odometry_of("registrations", frames_dir, calib, runs, min_fitness=0.0)
+    assert not gaps.any() and np.abs(heading(turned)[6:]).min() > 90  # without the floor the chain turns
