@@ -192,7 +192,8 @@ class VerifyConfig(Section):
     false_accept_rate: float = Field(0.002, gt=0, lt=1, description="threshold_rule = null: share of null pairs "
                                      "allowed to pass (measured on CARMEN logs, bench/bench_pairs_carmen.py); "
                                      "2D laser: the null's empirical quantile; LiDAR: the quantile of a normal "
-                                     "fitted to the null's centre (its far tail holds too few pairs)")
+                                     "through the null's median and 97.5th percentile (its far tail holds too "
+                                     "few pairs)")
     null_score: Literal["margin", "likelihood", "both"] = Field(
         "margin", description="threshold_rule = null: what a 2D laser pair must beat the null's (1 - "
         "false_accept_rate) quantile on: margin = mean likelihood at the found pose minus that at the best other "

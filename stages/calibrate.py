@@ -108,15 +108,16 @@ def lidar_null_threshold(store: FrameStore, frames_dir: Path, cfg: dict, out: Pa
 
 
 def normal_fit(scores: np.ndarray) -> tuple[float, float]:
-    """(centre, spread) of a normal fitted to the central part of the null's scores (median, half the
-    16-84 % range; Efron's empirical null). At a rate of 0.002 the empirical quantile rests on the 2-3
-    highest of 1,000 null pairs (lidar:300: 99.8th percentile 0.781, 99.9th 0.801, maximum 0.816); the
-    LiDAR null is close to normal (its 84th, 90th and 97.5th percentiles give spreads within 0.003 of each
-    other on lidar:300 and reverse:700). inf when no null pair was scored (nothing is accepted)."""
+    """(centre, spread) of a normal through the null's median and its 97.5th percentile (Efron's empirical
+    null, fitted to the upper half, where false accepts come from). At a rate of 0.002 the empirical
+    quantile rests on the 2-3 highest of 1,000 null pairs (lidar:300: 99.8th percentile 0.781, 99.9th
+    0.801, maximum 0.816); the 97.5th on 25. The LiDAR null is skewed to the right on long sequences
+    (reverse:2000: spread 0.076 from the 2.5th percentile, 0.095 from the 97.5th), so a symmetric fit
+    set the threshold too low there. inf when no null pair was scored (nothing is accepted)."""
     if len(scores) < 2:
         return float("inf"), 0.0
-    lo, mid, hi = np.quantile(np.asarray(scores, np.float64), [0.16, 0.5, 0.84])
-    return float(mid), float(hi - lo) / 2.0
+    mid, high = np.quantile(np.asarray(scores, np.float64), [0.5, 0.975])
+    return float(mid), float(high - mid) / float(NormalDist().inv_cdf(0.975))
 
 
 def _main_planar(cfg: dict, inputs: dict[str, Path], out: Path, env) -> dict:

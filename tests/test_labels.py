@@ -126,8 +126,8 @@ def test_hnsw_path_agrees_with_exact_on_easy_data():
 
 
 def test_lidar_null_threshold_from_a_normal_fit():
-    """calibrate's LiDAR threshold: a normal fitted to the centre of the null (median, half the 16-84 %
-    range), so a handful of outlying null pairs does not move it; no scored null pair accepts nothing."""
+    """calibrate's LiDAR threshold: a normal through the null's median and 97.5th percentile, so a handful
+    of outlying null pairs does not move it, and a heavier upper half raises it; no null pair, no accept."""
     from statistics import NormalDist
 
     from stages.calibrate import normal_fit
@@ -141,4 +141,6 @@ def test_lidar_null_threshold_from_a_normal_fit():
     assert abs(np.quantile(outliers, 0.998) - np.quantile(scores, 0.998)) > 0.05  # the raw quantile jumps
     threshold = centre + spread * NormalDist().inv_cdf(0.998)
     assert abs(threshold - (0.6 + 0.07 * 2.878)) < 0.02
+    skewed = np.concatenate([scores[scores <= 0.6], 0.6 + 1.5 * (scores[scores > 0.6] - 0.6)])
+    assert normal_fit(skewed)[1] > 1.3 * spread  # the upper half's spread, not the average of both
     assert normal_fit(np.zeros(0))[0] == float("inf")
