@@ -75,7 +75,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                "frames_uncalibrated": int(np.isnan(eps).sum()), "failures": counts, "threshold_rule": "tfvpr"}
     if store.modality == "lidar" and cfg["threshold_rule"] == "null":
         threshold, null_summary = lidar_null_threshold(store, inputs["frames"], cfg, out, env)
-        np.save(out / "eps_tfvpr.npy", eps)  # the paper's eps_i, kept for the report and the ablation
+        np.save(out / "eps_tfvpr.npy", eps)  # the paper's eps_i, kept beside it for comparison
         eps = np.full(n, threshold, dtype=np.float32)
         summary.update(threshold_rule="null", **null_summary)
     np.save(out / "eps.npy", eps)

@@ -145,9 +145,9 @@ def _scores_section(out: Path, frames_dir: Path, inputs: dict, decisions) -> dic
         null = np.load(calibration / "null_scores.npy")
         threshold = float(np.nanmedian(np.load(calibration / "eps.npy")))
         groups.append(("empirical null (calibrate)", null, np.array([threshold]), null >= threshold))
-        notes.append(f"verify.threshold_rule = null: the threshold ({threshold:.3g}) is the (1 - "
-                     f"verify.false_accept_rate) quantile of {len(null)} null pairs, which no rigid motion "
-                     "explains (accepted = would pass).")
+        notes.append(f"verify.threshold_rule = null: the threshold ({threshold:.3g}) is set from {len(null)} "
+                     "null pairs, which no rigid motion explains, so that about verify.false_accept_rate of "
+                     "them pass (accepted = would pass; LiDAR: through a normal fitted to them, see the README).")
     score = "inliers" if planar else "score (fitness)"
     return {"heading": "Verification scores", "notes": notes, "images": [
         (run_figures.plot_score_histograms(out / "scores.png", groups, score), "scores against the thresholds")]}

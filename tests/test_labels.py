@@ -137,7 +137,7 @@ def test_lidar_null_threshold_from_a_normal_fit():
     centre, spread = normal_fit(scores)
     assert abs(centre - 0.6) < 0.005 and abs(spread - 0.07) < 0.005
     outliers = np.concatenate([scores, np.full(10, 0.99)])  # 0.2 % of look-alike pairs at the top
-    assert abs(normal_fit(outliers)[0] - centre) < 0.002
+    assert abs(normal_fit(outliers)[0] - centre) < 0.002 and abs(normal_fit(outliers)[1] - spread) < 0.003
     assert abs(np.quantile(outliers, 0.998) - np.quantile(scores, 0.998)) > 0.05  # the raw quantile jumps
     threshold = centre + spread * NormalDist().inv_cdf(0.998)
     assert abs(threshold - (0.6 + 0.07 * 2.878)) < 0.02
