@@ -50,7 +50,8 @@ def lidar40(sim_lidar, tmp_path_factory) -> Path:
     return data
 
 # The small LiDAR run most modules read (never modify): two epochs so some loop closures get verified.
-SMALL_LIDAR_ARGS = ["--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "train.queries_per_batch=8",
+SMALL_LIDAR_ARGS = ["--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
+                    "--set", "train.queries_per_batch=8",
                     "--quiet", "--set", "run.torch_threads=1"]
 
 

@@ -12,7 +12,8 @@ from pipeline import codehash
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeline", "stages", "schemas")
-SMALL = ["--epochs", "1", "--set", "ingest.lidar_points=256", "--set", "train.queries_per_batch=8",
+SMALL = ["--epochs", "1", "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
+         "--set", "train.queries_per_batch=8",
          "--set", "run.torch_threads=1", "--set", "run.workers=1"]
 
 

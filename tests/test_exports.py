@@ -265,7 +265,8 @@ def run_without_poses(sim_lidar, tmp_path_factory):
     run_dir = tmp_path_factory.getbasetemp() / "shared-runs" / "noposes-sptm"
     # not --quiet: the skip is announced at info level
     result = cli("run", dataset, "--out", run_dir, "--variant", "sptm", "--epochs", "1",
-                 "--set", "ingest.lidar_points=256", "--set", "train.queries_per_batch=8",
+                 "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
+                 "--set", "train.queries_per_batch=8",
                  "--set", "net.point_widths=[16,32]", "--set", "net.out_dim=32", "--set", "net.clusters=4",
                  *ONE_THREAD)
     return run_dir, result

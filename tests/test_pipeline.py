@@ -12,7 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ["--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "train.queries_per_batch=8",
+FAST = ["--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
+        "--set", "train.queries_per_batch=8",
         "--set", "run.torch_threads=1", "--quiet"]
 
 

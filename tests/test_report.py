@@ -217,8 +217,8 @@ def run_without_ground_truth(sim_lidar, tmp_path_factory):
         (dataset / "scans" / scan.name).symlink_to(scan)
     run_dir = tmp_path_factory.mktemp("nogt-run") / "run"
     result = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(dataset), "--out", str(run_dir),
-                             "--epochs", "2", "--set", "ingest.lidar_points=256", "--set",
-                             "train.queries_per_batch=8", "--set", "run.torch_threads=1"],
+                             "--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
+                             "--set", "train.queries_per_batch=8", "--set", "run.torch_threads=1"],
                             capture_output=True, text=True, cwd=root, timeout=900,
                             env=dict(os.environ, PYTHONPATH=str(root)))
     assert result.returncode == 0, result.stderr
