@@ -164,18 +164,29 @@ class VerifyConfig(Section):
     ransac_iterations: int = Field(500, ge=1, description="RANSAC iterations")
     min_inliers: int = Field(30, ge=1, description="absolute floor of RANSAC inliers")
     shard_pairs: int = Field(256, ge=1, description="pairs per parallel task; finished shards survive a kill")
-    panorama_threshold: Literal["tfvpr", "inliers"] = Field(
-        "tfvpr", description="panoramas: tfvpr = the paper's eps_i, the mean inliers of the frame against its "
-        "temporal neighbours (which share the light of the moment, so revisits under another light fall far "
-        "below it); inliers = eps_i or, below it, verify.panorama_min_inliers and the best pair of its frames "
-        "(verify.panorama_pairs): 74 % instead of 4 % coverage with vlad's candidates, but 62 % correct with "
-        "tfvpr's on panorama-reverse:400, so not the default (README)")
-    panorama_min_inliers: int = Field(60, ge=1, description="panoramas, panorama_threshold = inliers: RANSAC inliers "
-                                      "a pair needs")
+    panorama_threshold: Literal["parallax", "tfvpr", "inliers"] = Field(
+        "parallax", description="panoramas: parallax = eps_i or, below it, verify.panorama_min_inliers and views "
+        "that move no more than the frames' temporal neighbours verify.panorama_parallax_lag frames apart (the "
+        "rotation-compensated mean parallax of the inliers), or up to verify.panorama_parallax_slack times that "
+        "for the closest pair of its frames (verify.panorama_pairs); tfvpr = the paper's eps_i alone, the mean "
+        "inliers of the frame against its temporal neighbours (which share the light of the moment, so revisits "
+        "under another light fall far below it: 4 % coverage on panorama-reverse:400); inliers = eps_i or, below "
+        "it, verify.panorama_min_inliers and the best pair (most inliers) of its frames (README)")
+    panorama_min_inliers: int = Field(60, ge=1, description="panoramas, panorama_threshold = parallax or inliers: "
+                                      "RANSAC inliers a pair below eps_i needs")
+    panorama_parallax_lag: int = Field(2, ge=1, description="panoramas: frames between the temporal neighbours "
+                                       "whose parallax is a frame's reference (calibrate); a revisit passes "
+                                       "panorama_threshold = parallax when it is about this many frames' travel "
+                                       "away or less")
+    panorama_parallax_slack: float = Field(1.5, ge=1.0, description="panoramas, panorama_threshold = parallax: "
+                                           "a pair up to this many times the reference parallax passes when it "
+                                           "is the closest (least parallax) pair of its frames "
+                                           "(verify.panorama_pairs)")
     panorama_pairs: Literal["mutual", "either", "all"] = Field(
-        "mutual", description="panoramas: which of the pairs below eps_i that pass panorama_min_inliers are kept. "
-        "A pair of images fixes no distance, so views 5-10 m along the street from a revisit pass too; mutual = "
-        "a pair that is the best (most inliers) of both its frames, either = of one of them (more coverage, "
+        "mutual", description="panoramas: which pairs below eps_i that pass panorama_min_inliers (and, with "
+        "parallax, up to panorama_parallax_slack) are kept. A pair of images fixes no distance, so views 5-10 m "
+        "along the street from a revisit pass an inlier test too; mutual = a pair that is the best (parallax: "
+        "least parallax; inliers: most inliers) of both its frames, either = of one of them (more coverage, "
         "less precision), all = every one (README: Panoramas under changing light)")
     planar_matcher: Literal["correlative", "icp"] = Field(
         "correlative", description="2D laser scans: global correlative scan matching of local submaps "
@@ -184,7 +195,7 @@ class VerifyConfig(Section):
         "null", description="2D laser correlative and LiDAR ICP checks: null = accept above the (1 - "
         "false_accept_rate) quantile of an empirical null (verify.null), one threshold per sequence; tfvpr = the "
         "paper's eps_i from temporal neighbours, which turns away revisits from the other lane (README). "
-        "Panorama checks always use eps_i (verify.panorama_threshold)")
+        "Panorama checks use verify.panorama_threshold")
     null: Literal["mirror", "far"] = Field(
         "mirror", description="threshold_rule = null: mirror = submaps (2D) or scans (LiDAR) against mirror images "
         "of others (no rigid motion explains them; misses aliasing between look-alike rooms); far = frames far apart in time as "

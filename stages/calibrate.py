@@ -3,8 +3,10 @@
 verify.threshold_rule = tfvpr: the paper's eps_i from frame i against its temporal neighbours, which are
 known to show the same place, so their scores say what "same place" scores like for this frame (open
 street vs. cluttered yard). null (the default for LiDAR and 2D laser): one threshold per sequence from an
-empirical null, pairs that no rigid motion explains scored by the same check. Computed once per run, not
-per epoch: it depends on the data and the check, not on the model."""
+empirical null, pairs that no rigid motion explains scored by the same check. Panoramas also get each
+frame's parallax reference (parallax_reference.npy): how much its views move between temporal neighbours
+verify.panorama_parallax_lag frames apart. Computed once per run, not per epoch: it depends on the data and
+the check, not on the model."""
 from __future__ import annotations
 
 import json
@@ -19,8 +21,9 @@ from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
 from stages.geometry.paircheck2d import (NULL_NEAR_WINDOW, NULL_SEED, calibrate_planar, failure_warning, null_pairs,
                                          reason_counts, uses_correlative)
 
-VERSION = 6  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
-# 5: the null records likelihood and margin, both thresholds (null_thresholds.json); 6: 3D LiDAR threshold from a mirror null
+VERSION = 7  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
+# 5: the null records likelihood and margin, both thresholds (null_thresholds.json); 6: 3D LiDAR threshold from a mirror null;
+# 7: panoramas' parallax reference
 SECTIONS = ("verify",)
 
 RULES = {"min": np.min, "mean": np.mean, "median": np.median, "max": np.max}
@@ -73,6 +76,13 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     summary = {"temporal_pairs": len(pairs), "ok_share": float(ok.mean()) if len(ok) else 0.0,
                "eps_median": float(np.nanmedian(eps)) if np.isfinite(eps).any() else None,
                "frames_uncalibrated": int(np.isnan(eps).sum()), "failures": counts, "threshold_rule": "tfvpr"}
+    if store.modality == "panorama":
+        reference = parallax_reference(n, table.column("src").to_numpy(), table.column("dst").to_numpy(),
+                                       table.column("parallax").to_numpy(zero_copy_only=False), ok,
+                                       int(cfg["panorama_parallax_lag"]))
+        np.save(out / "parallax_reference.npy", reference)
+        summary["parallax_reference_median_deg"] = (round(float(np.degrees(np.median(reference))), 3)
+                                                    if np.isfinite(reference).any() else None)
     if store.modality == "lidar" and cfg["threshold_rule"] == "null":
         threshold, null_summary = lidar_null_threshold(store, inputs["frames"], cfg, out, env)
         np.save(out / "eps_tfvpr.npy", eps)  # the paper's eps_i, kept beside it for comparison
@@ -80,6 +90,22 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         summary.update(threshold_rule="null", **null_summary)
     np.save(out / "eps.npy", eps)
     return summary
+
+
+def parallax_reference(n: int, src: np.ndarray, dst: np.ndarray, parallax: np.ndarray, ok: np.ndarray,
+                       lag: int) -> np.ndarray:
+    """(n,) radians: the median parallax of frame i against its temporal neighbours `lag` frames away.
+
+    Two panoramas fix no distance, but the sequence has its own unit: a revisit whose views move less than
+    the frame's neighbours `lag` frames apart is at most about that far away, whatever the depth of the
+    street. A frame with no such check that passed (the end of a run, failed checks) gets the sequence's
+    median."""
+    src, dst = np.asarray(src, np.int64), np.asarray(dst, np.int64)
+    at_lag = np.abs(dst - src) == lag
+    reference = per_frame_thresholds(n, src[at_lag], dst[at_lag], np.nan_to_num(parallax[at_lag], nan=0.0),
+                                     "median", ok=np.asarray(ok, bool)[at_lag] & np.isfinite(parallax[at_lag]))
+    known = np.isfinite(reference)
+    return np.where(known, reference, np.median(reference[known]) if known.any() else np.nan).astype(np.float32)
 
 
 def lidar_null_threshold(store: FrameStore, frames_dir: Path, cfg: dict, out: Path, env) -> tuple[float, dict]:

@@ -11,8 +11,9 @@ import pyarrow.parquet as pq
 from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
 from stages.geometry.paircheck2d import PlanarStore, failure_warning, null_rule, reason_counts, uses_correlative
 
-VERSION = 4  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
-# 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold
+VERSION = 5  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+# 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
+# 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax)
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -47,27 +48,43 @@ def accept_planar_both(accepted: np.ndarray, likelihood: np.ndarray, likelihood_
 
 
 def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, score: np.ndarray,
-                          eps_pair: np.ndarray, cfg: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                          eps_pair: np.ndarray, cfg: dict, parallax: np.ndarray | None = None,
+                          parallax_reference: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(accepted, threshold, reason of a rejection or "") of panorama pairs.
 
     A pair that scores like the frames' temporal neighbours (the paper's eps) is the same place. Below
-    that, a pair needs verify.panorama_min_inliers and to be the best pair of both its frames (or of one:
-    verify.panorama_pairs): revisits under another light score well below eps, and the views 5-10 m
-    along the street from a revisit pass the inlier test too. panorama_threshold = tfvpr: eps alone."""
+    that, a pair needs verify.panorama_min_inliers, and revisits under another light score well below eps
+    while the views 5-10 m along the street from a revisit pass the inlier test too. So, by
+    panorama_threshold: parallax = its views move no more than the frames' temporal neighbours
+    panorama_parallax_lag frames apart (parallax at most parallax_reference, the geometric mean of its
+    frames' references), or up to panorama_parallax_slack times that when it is the closest (least
+    parallax) pair of its frames (verify.panorama_pairs); inliers = the best pair (most inliers) of its
+    frames; tfvpr = eps alone."""
     ok, score = np.asarray(ok, bool), np.asarray(score, np.float64)
     eps = eps_threshold(eps_pair, cfg["min_inliers"]).astype(np.float32)
     like_temporal = ok & (score >= eps)
-    if cfg["panorama_threshold"] == "tfvpr":
+    rule = cfg["panorama_threshold"]
+    if rule == "tfvpr":
         return like_temporal, eps, np.where(ok & ~like_temporal, "below threshold", "").astype(object)
     floor = np.full(len(score), float(max(cfg["panorama_min_inliers"], cfg["min_inliers"])), np.float32)
     passed = ok & (score >= floor)
     why = np.where(ok & ~passed, "below threshold", "").astype(object)
+    near = np.zeros(len(score), dtype=bool)
+    rank = score
+    if rule == "parallax":
+        parallax = np.nan_to_num(np.asarray(parallax, np.float64), nan=np.inf)
+        limit = np.nan_to_num(np.asarray(parallax_reference, np.float64), nan=-np.inf)
+        near = passed & (parallax <= limit)
+        why[passed & ~near] = "views further apart than the temporal neighbours' reference"
+        passed = passed & (parallax <= float(cfg["panorama_parallax_slack"]) * limit)
+        rank = -parallax  # the closest view of the place moves least
     if cfg["panorama_pairs"] == "all":
-        accepted = passed | like_temporal
+        accepted = passed | near | like_temporal
     else:
         mutual = cfg["panorama_pairs"] == "mutual"
-        accepted = (passed & best_per_frame(src, dst, score, passed, mutual)) | like_temporal
-        why[passed & ~accepted] = f"below eps and not the best pair of {'both frames' if mutual else 'either frame'}"
+        accepted = (passed & best_per_frame(src, dst, rank, passed, mutual)) | near | like_temporal
+        if rule == "inliers":
+            why[passed & ~accepted] = f"below eps and not the best pair of {'both frames' if mutual else 'either frame'}"
     why[accepted] = ""
     return accepted, np.where(like_temporal, eps, floor).astype(np.float32), why
 
@@ -89,7 +106,11 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     score = table.column("score").to_numpy(zero_copy_only=False)
     eps_pair = PAIR_RULES[cfg["eps_pair"]](eps[src], eps[dst]) if len(src) else np.zeros(0)
     if store.modality == "panorama":
-        accepted, threshold, why = accept_panorama_pairs(src, dst, ok, score, eps_pair, cfg)
+        reference = np.load(inputs["calibration"] / "parallax_reference.npy")
+        reference_pair = np.sqrt(reference[src] * reference[dst]) if len(src) else np.zeros(0, np.float32)
+        accepted, threshold, why = accept_panorama_pairs(
+            src, dst, ok, score, eps_pair, cfg, table.column("parallax").to_numpy(zero_copy_only=False), reference_pair)
+        table = table.append_column("parallax_reference", pa.array(reference_pair.astype(np.float32)))
     else:
         accepted, threshold = accept_pairs(
             store.modality, ok, score, np.nan_to_num(table.column("rmse").to_numpy(zero_copy_only=False), nan=0.0),

@@ -37,7 +37,7 @@ def test_panorama_pairs_pass_the_inlier_threshold_then_only_a_frames_best_stays(
     from stages.verify import accept_panorama_pairs
 
     cfg = VerifyConfig().model_dump()
-    assert (cfg["panorama_threshold"], cfg["panorama_min_inliers"], cfg["panorama_pairs"]) == ("tfvpr", 60, "mutual")
+    assert (cfg["panorama_threshold"], cfg["panorama_min_inliers"], cfg["panorama_pairs"]) == ("parallax", 60, "mutual")
     cfg.update(panorama_threshold="inliers", panorama_pairs="either")
     src, dst = np.array([0, 0, 10, 3, 4]), np.array([10, 11, 30, 40, 41])
     ok = np.array([True, True, True, True, False])
@@ -60,3 +60,35 @@ def test_panorama_pairs_pass_the_inlier_threshold_then_only_a_frames_best_stays(
     # mutual (the default): 0-11 is the best of 0 and of 11, 0-10 of neither; 3-40 and 10-30 stay by eps
     accepted, _, _ = accept_panorama_pairs(src, dst, ok, score, eps, {**cfg, "panorama_pairs": "mutual"})
     assert accepted.tolist() == [False, True, True, True, False]
+
+
+def test_panorama_pairs_below_eps_pass_on_parallax_against_the_temporal_reference():
+    from schemas.config import VerifyConfig
+    from stages.verify import accept_panorama_pairs
+
+    cfg = VerifyConfig().model_dump()
+    assert (cfg["panorama_parallax_lag"], cfg["panorama_parallax_slack"]) == (2, 1.5)
+    # frame 0 seen again at 10, 11 and 12 (views along the street, another light: all below eps); 5-50
+    # moves less than its reference but has 40 inliers (under 60); 6-60's parallax is unknown
+    src, dst = np.array([0, 0, 0, 5, 6]), np.array([10, 11, 12, 50, 60])
+    ok = np.ones(5, bool)
+    score = np.array([90.0, 120.0, 70.0, 40.0, 200.0])
+    eps = np.full(5, 160.0)
+    parallax = np.array([0.09, 0.12, 0.16, 0.05, np.nan])  # radians
+    reference = np.full(5, 0.10)  # the frames' neighbours two frames apart move 0.10 rad
+    accepted, threshold, why = accept_panorama_pairs(src, dst, ok, score, eps, cfg, parallax, reference)
+    # 0-10 moves less than the reference: kept although 0-11 has more inliers; 0-11 (1.2x) is frame 11's
+    # closest pair but not frame 0's (0-10 is), so not mutual; 0-12 (1.6x) is past the slack
+    assert accepted.tolist() == [True, False, False, False, True]  # 6-60 stays by eps (200 >= 160)
+    assert why.tolist()[:4] == ["", "views further apart than the temporal neighbours' reference",
+                                "views further apart than the temporal neighbours' reference", "below threshold"]
+    assert threshold.tolist() == [60.0, 60.0, 60.0, 60.0, 160.0]
+    # without 0-10, 0-11 is the closest pair of both its frames and within the slack
+    keep = np.array([1, 2, 3, 4])
+    accepted, _, _ = accept_panorama_pairs(src[keep], dst[keep], ok[keep], score[keep], eps[keep], cfg,
+                                           parallax[keep], reference[keep])
+    assert accepted.tolist() == [True, False, False, True]
+    # a frame pair without a reference (nan) passes on parallax never
+    accepted, _, _ = accept_panorama_pairs(src[:1], dst[:1], ok[:1], score[:1], eps[:1], cfg, parallax[:1],
+                                           np.array([np.nan]))
+    assert accepted.tolist() == [False]

@@ -330,3 +330,23 @@ def test_deterministic_for_a_seed(room):
 def test_square_pixel_fov():
     assert square_pixel_vertical_fov(1024, 512) == pytest.approx(math.pi)
     assert square_pixel_vertical_fov(512, 128) == pytest.approx(math.pi / 2)
+
+
+def test_parallax_grows_with_the_distance_between_views_whatever_the_heading(room, centre_view):
+    # verify reads a panorama pair's distance from it (against temporal neighbours' parallax): it must be
+    # ~0 for a pure turn and grow with the baseline, for any heading change
+    image, (xy_a, desc_a) = centre_view
+    height, width = image.shape
+    turned = verify_panorama_pair(xy_a, desc_a, *panorama_keypoints(np.roll(image, 100, axis=1)), width, height)
+    assert turned["parallax"] < math.radians(0.5)
+    pos_a = np.array([0.3, -0.2, 1.4])
+    parallax = []
+    for baseline, yaw in [(0.15, 2.0), (0.3, -1.0), (0.6, 0.4 + math.pi)]:
+        pos_b = pos_a + baseline * np.array([math.cos(0.7), math.sin(0.7), 0.0])
+        result = verify_panorama_pair(xy_a, desc_a, *panorama_keypoints(render_panorama(room, pos_b, yaw)),
+                                      width, height)
+        assert result["ok"], result["reason"]
+        parallax.append(result["parallax"])
+    assert parallax[0] < parallax[1] < parallax[2]
+    assert math.isnan(verify_panorama_pair(xy_a, desc_a, np.zeros((0, 2)), np.zeros((0, 32), np.uint8),
+                                           width, height)["parallax"])

@@ -17,6 +17,8 @@ CHECK_SCHEMA = pa.schema([
     ("score", pa.float32()), ("rmse", pa.float32()), ("inliers", pa.int32()), ("yaw", pa.float32()),
     ("relative_pose", pa.list_(pa.float64(), 16)),
 ])
+# panoramas also record the rotation-compensated parallax of the inliers (radians): verify reads distance from it
+PANORAMA_SCHEMA = CHECK_SCHEMA.append(pa.field("parallax", pa.float32()))
 
 
 class FrameStore:
@@ -36,6 +38,7 @@ class FrameStore:
             self.offsets = np.load(frames_dir / "kp_offsets.npy")
             self.kp_xy = np.memmap(frames_dir / "kp_xy.f32", dtype=np.float32, mode="r").reshape(-1, 2)
             self.kp_desc = np.memmap(frames_dir / "kp_desc.u8", dtype=np.uint8, mode="r").reshape(-1, 32)
+            self.schema = PANORAMA_SCHEMA  # run_sharded reads the shards with it
 
     def frame(self, i: int) -> tuple:
         a, b = int(self.offsets[i]), int(self.offsets[i + 1])
@@ -69,7 +72,8 @@ def check_shard(task: dict) -> pa.Table:
 
         return check_planar_shard(task)
     pairs, frames, params = task["pairs"], task["frames"], task["params"]
-    rows = {name: [] for name in CHECK_SCHEMA.names}
+    schema = CHECK_SCHEMA if task["modality"] == "lidar" else PANORAMA_SCHEMA
+    rows = {name: [] for name in schema.names}
     if task["modality"] == "lidar":
         import open3d as o3d
 
@@ -115,6 +119,7 @@ def check_shard(task: dict) -> pa.Table:
                                        min_matches=params["min_matches"], seed=a * 1_000_003 + b,
                                        vertical_fov=task["vertical_fov"])
             score, rmse, inliers = float(res.get("inliers", 0)), np.nan, int(res.get("inliers", 0))
+            rows["parallax"].append(res.get("parallax", np.nan))
         transform = np.asarray(res.get("transform", np.eye(4)), dtype=np.float64).reshape(16)
         rows["src"].append(a)
         rows["dst"].append(b)
@@ -125,7 +130,7 @@ def check_shard(task: dict) -> pa.Table:
         rows["inliers"].append(inliers)
         rows["yaw"].append(float(res.get("yaw", 0.0)))
         rows["relative_pose"].append(transform.tolist())
-    return pa.table(rows, schema=CHECK_SCHEMA)
+    return pa.table(rows, schema=schema)
 
 
 def check_params(verify_cfg: dict) -> dict:
@@ -154,7 +159,7 @@ def run_sharded(store: FrameStore, pairs: np.ndarray, verify_cfg: dict, shard_di
         tmp = names[k].with_suffix(".tmp")
         pq.write_table(table, tmp)
         tmp.replace(names[k])
-    schema = getattr(store, "schema", CHECK_SCHEMA)  # a store may record more per pair (PlanarStore)
+    schema = getattr(store, "schema", CHECK_SCHEMA)  # a store may record more per pair (panoramas, PlanarStore)
     tables = [pq.read_table(name, schema=schema) for name in names]
     return pa.concat_tables(tables) if tables else schema.empty_table()
 

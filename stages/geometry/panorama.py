@@ -33,7 +33,7 @@ MIN_INLIER_SECTORS = 3  # ok needs inliers spread over at least this many azimut
 
 # ------------------------------------------------------------------------------------------ verification
 def _result(ok, reason, inliers=0, matches=0, yaw=0.0, transform=None, model="none", roll_estimate=float("nan"),
-            sectors=0):
+            sectors=0, parallax=float("nan")):
     return {
         "ok": bool(ok),
         "reason": reason,
@@ -45,6 +45,7 @@ def _result(ok, reason, inliers=0, matches=0, yaw=0.0, transform=None, model="no
         "model": model,
         "roll_estimate": float(roll_estimate),
         "inlier_sectors": int(sectors),
+        "parallax": float(parallax),
     }
 
 
@@ -74,7 +75,8 @@ def verify_panorama_pair(
     rotation mapping b's bearings into a's frame, unit translation direction of b's origin in a, or zeros
     when the pair is explained by a pure rotation), model ("rotation", "essential-planar",
     "essential-general" or "none"), roll_estimate (heading from the column histogram alone) and
-    inlier_sectors (of 16 azimuth sectors of a, those holding >= 2 inliers). ok needs >= min_matches
+    inlier_sectors (of 16 azimuth sectors of a, those holding >= 2 inliers) and parallax (radians, see
+    rotated_parallax; nan without a model). ok needs >= min_matches
     matches, >= min_matches inliers and inliers in >= 3 sectors. vertical_fov defaults to square pixels
     (2 pi H / W, at most pi). Deterministic for a seed; degenerate input never raises.
     """
@@ -133,7 +135,20 @@ def verify_panorama_pair(
         reason = "inliers bunched in a narrow part of the view"
     else:
         reason = ""
-    return _result(not reason, reason, n_inliers, n_matches, yaw, transform, model, roll, sectors)
+    return _result(not reason, reason, n_inliers, n_matches, yaw, transform, model, roll, sectors,
+                   rotated_parallax(fa[mask], fb[mask], transform[:3, :3]))
+
+
+def rotated_parallax(fa: np.ndarray, fb: np.ndarray, rotation: np.ndarray) -> float:
+    """Mean angle (radians) between a's inlier bearings and b's, turned into a's frame: what is left of
+    the motion once the heading change is taken out. It grows with the distance between the two views
+    (as baseline / depth), so it measures how far apart they are in units the sequence itself sets:
+    verify compares it with the parallax of each frame's temporal neighbours. The mean, not the median:
+    the near points that move most are what tells a view 2 m away from one 5 m away."""
+    if len(fa) == 0:
+        return float("nan")
+    cosines = np.clip(np.einsum("ij,ij->i", fa, fb @ np.asarray(rotation).T), -1.0, 1.0)
+    return float(np.arccos(cosines).mean())
 
 
 def inlier_sectors(u: np.ndarray, width: int) -> int:
