@@ -95,7 +95,7 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
             deps = {"model": model, "labels": labels, **({"free": "describe"} if second else {})}
             nodes.append(_node(expand, conf, deps, epoch=e,
                                extra={"space": "training_free" if training_free else "learned"}))
-            nodes.append(_node(verify, conf, {"candidates": nodes[-1].id, "frames": "ingest",
+            nodes.append(_node(verify, conf, {"candidates": nodes[-1].id, "frames": "ingest", "labels": labels,
                                               "calibration": "calibrate"}, epoch=e, resumable=True))
             nodes.append(_node(merge, conf, {"labels": labels, "verified": nodes[-1].id}, epoch=e))
             labels = nodes[-1].id

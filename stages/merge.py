@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 
 from stages.learning.labels import DECISIONS_SCHEMA, csr_union, load_labels, save_labels
 
-VERSION = 1
+VERSION = 2  # 2: decisions carry the panoramas' parallax; columns a check does not record are null
 SECTIONS: tuple[str, ...] = ()
 
 
@@ -25,9 +25,11 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     accepted = verified.column("accepted").to_numpy(zero_copy_only=False)
     src = verified.column("src").to_numpy()[accepted]
     dst = verified.column("dst").to_numpy()[accepted]
-    new = verified.select([n for n in DECISIONS_SCHEMA.names if n != "epoch"])
-    new = new.append_column("epoch", pa.array(np.full(verified.num_rows, env.epoch, dtype=np.int32)))
+    columns = {field.name: (verified.column(field.name) if field.name in verified.column_names
+                            else pa.nulls(verified.num_rows, field.type)) for field in DECISIONS_SCHEMA}
+    columns["epoch"] = pa.array(np.full(verified.num_rows, env.epoch, dtype=np.int32))
+    new = pa.table(columns)
     merged = merge_sets(sets, src, dst)
-    save_labels(out, merged, pa.concat_tables([decisions, new.select(DECISIONS_SCHEMA.names).cast(DECISIONS_SCHEMA)]))
+    save_labels(out, merged, pa.concat_tables([decisions.cast(DECISIONS_SCHEMA), new.cast(DECISIONS_SCHEMA)]))
     return {"accepted": int(accepted.sum()), "decided_total": decisions.num_rows + verified.num_rows,
             "positive_pairs": int(len(merged["pos"][1]) // 2)}

@@ -13,7 +13,8 @@ from stages.geometry.paircheck2d import PlanarStore, failure_warning, null_rule,
 
 VERSION = 5  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
-# 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax)
+# 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
+# earlier epochs' accepted pairs compete for the closest pair of a frame
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -49,7 +50,8 @@ def accept_planar_both(accepted: np.ndarray, likelihood: np.ndarray, likelihood_
 
 def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, score: np.ndarray,
                           eps_pair: np.ndarray, cfg: dict, parallax: np.ndarray | None = None,
-                          parallax_reference: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                          parallax_reference: np.ndarray | None = None, earlier: tuple | None = None,
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(accepted, threshold, reason of a rejection or "") of panorama pairs.
 
     A pair that scores like the frames' temporal neighbours (the paper's eps) is the same place. Below
@@ -59,7 +61,10 @@ def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, scor
     panorama_parallax_lag frames apart (parallax at most parallax_reference, the geometric mean of its
     frames' references), or up to panorama_parallax_slack times that when it is the closest (least
     parallax) pair of its frames (verify.panorama_pairs); inliers = the best pair (most inliers) of its
-    frames; tfvpr = eps alone."""
+    frames; tfvpr = eps alone. earlier = (src, dst, parallax) of the pairs accepted in earlier epochs: they
+    compete for "closest" too, or a later epoch, whose candidates leave out every pair already decided,
+    would accept the best of what is left, the view 3-4 m along the street (panorama-reverse:400: 17 of 35
+    such acceptances wrong in epoch 3)."""
     ok, score = np.asarray(ok, bool), np.asarray(score, np.float64)
     eps = eps_threshold(eps_pair, cfg["min_inliers"]).astype(np.float32)
     like_temporal = ok & (score >= eps)
@@ -82,7 +87,14 @@ def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, scor
         accepted = passed | near | like_temporal
     else:
         mutual = cfg["panorama_pairs"] == "mutual"
-        accepted = (passed & best_per_frame(src, dst, rank, passed, mutual)) | near | like_temporal
+        k = len(src)
+        if rule == "parallax" and earlier is not None and len(earlier[0]):
+            src, dst = np.r_[src, earlier[0]], np.r_[dst, earlier[1]]
+            rank = np.r_[rank, -np.nan_to_num(np.asarray(earlier[2], np.float64), nan=np.inf)]
+            passed_all = np.r_[passed, np.ones(len(earlier[0]), bool)]
+        else:
+            passed_all = passed
+        accepted = (passed & best_per_frame(src, dst, rank, passed_all, mutual)[:k]) | near | like_temporal
         if rule == "inliers":
             why[passed & ~accepted] = f"below eps and not the best pair of {'both frames' if mutual else 'either frame'}"
     why[accepted] = ""
@@ -108,8 +120,12 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     if store.modality == "panorama":
         reference = np.load(inputs["calibration"] / "parallax_reference.npy")
         reference_pair = np.sqrt(reference[src] * reference[dst]) if len(src) else np.zeros(0, np.float32)
+        decided = pq.read_table(inputs["labels"] / "decisions.parquet", columns=["src", "dst", "accepted", "parallax"])
+        decided = decided.filter(decided.column("accepted"))
+        earlier = tuple(decided.column(name).to_numpy(zero_copy_only=False) for name in ("src", "dst", "parallax"))
         accepted, threshold, why = accept_panorama_pairs(
-            src, dst, ok, score, eps_pair, cfg, table.column("parallax").to_numpy(zero_copy_only=False), reference_pair)
+            src, dst, ok, score, eps_pair, cfg, table.column("parallax").to_numpy(zero_copy_only=False), reference_pair,
+            earlier)
         table = table.append_column("parallax_reference", pa.array(reference_pair.astype(np.float32)))
     else:
         accepted, threshold = accept_pairs(

@@ -92,3 +92,14 @@ def test_panorama_pairs_below_eps_pass_on_parallax_against_the_temporal_referenc
     accepted, _, _ = accept_panorama_pairs(src[:1], dst[:1], ok[:1], score[:1], eps[:1], cfg, parallax[:1],
                                            np.array([np.nan]))
     assert accepted.tolist() == [False]
+    # an earlier epoch already accepted 0-9 at 0.08 rad: frame 0's closest pair is known, so 0-11 (1.2x),
+    # the best of what a later epoch proposes, is no longer the closest of frame 0
+    accepted, _, _ = accept_panorama_pairs(src[keep], dst[keep], ok[keep], score[keep], eps[keep], cfg,
+                                           parallax[keep], reference[keep],
+                                           earlier=(np.array([0]), np.array([9]), np.array([0.08])))
+    assert accepted.tolist() == [False, False, False, True]
+    # an earlier pair of other frames changes nothing
+    accepted, _, _ = accept_panorama_pairs(src[keep], dst[keep], ok[keep], score[keep], eps[keep], cfg,
+                                           parallax[keep], reference[keep],
+                                           earlier=(np.array([70]), np.array([90]), np.array([0.01])))
+    assert accepted.tolist() == [True, False, False, True]

@@ -23,6 +23,7 @@ DECISIONS_SCHEMA = pa.schema([
     ("feature_distance", pa.float32()), ("epoch", pa.int32()), ("reason", pa.string()),
     ("relative_pose", pa.list_(pa.float64(), 16)),
     ("proposed_by", pa.string()),  # learned | training_free | both (expand.sources)
+    ("parallax", pa.float32()),  # panoramas: the inliers' rotation-compensated parallax, radians (null otherwise)
 ])
 
 
