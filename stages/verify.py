@@ -123,9 +123,11 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         decided = pq.read_table(inputs["labels"] / "decisions.parquet", columns=["src", "dst", "accepted", "parallax"])
         decided = decided.filter(decided.column("accepted"))
         earlier = tuple(decided.column(name).to_numpy(zero_copy_only=False) for name in ("src", "dst", "parallax"))
-        accepted, threshold, why = accept_panorama_pairs(
-            src, dst, ok, score, eps_pair, cfg, table.column("parallax").to_numpy(zero_copy_only=False), reference_pair,
-            earlier)
+        # A pair explained by a pure turn (no translation) shows no parallax to read a distance from: its
+        # inliers may all lie far off (panorama:100: a look-alike 20 m away, 67 inliers, 0.6 degrees)
+        parallax = np.where(translation > 0, table.column("parallax").to_numpy(zero_copy_only=False), np.nan)
+        accepted, threshold, why = accept_panorama_pairs(src, dst, ok, score, eps_pair, cfg, parallax, reference_pair,
+                                                         earlier)
         table = table.append_column("parallax_reference", pa.array(reference_pair.astype(np.float32)))
     else:
         accepted, threshold = accept_pairs(
