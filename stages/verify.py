@@ -152,6 +152,11 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     pq.write_table(table, out / "verified.parquet")
     counts = reason_counts(table)
     ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    if store.modality == "panorama":  # a candidate with too few inliers was scored: it is another place
+        from stages.geometry.panorama import VERDICTS
+
+        ok = ok | np.isin(np.array(table.column("reason").to_pylist(), dtype=object), VERDICTS)
+        counts = {reason: count for reason, count in counts.items() if reason not in VERDICTS}
     touched = np.unique(np.concatenate([src, dst]))
     scored = np.unique(np.concatenate([src[ok], dst[ok]]))
     warning = failure_warning(f"verify e{env.epoch}", len(touched) - len(scored), len(touched), counts)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from stages.geometry.orb import heading_peaks, panorama_keypoints, pixel_to_bearing, square_pixel_vertical_fov
-from stages.geometry.panorama import verify_panorama_pair
+from stages.geometry.panorama import VERDICTS, verify_panorama_pair
 
 ROOM_MIN = np.array([-4.0, -3.0, 0.0])
 ROOM_MAX = np.array([4.0, 3.0, 3.0])
@@ -276,6 +276,7 @@ def test_unrelated_images_are_rejected(room):
     result = verify_panorama_pair(*panorama_keypoints(image_a), *panorama_keypoints(image_b), width, height)
     assert not result["ok"]
     assert result["reason"] in ("too few matches", "too few inliers")
+    assert result["reason"] in VERDICTS  # a verdict (another place), not a pair verify could not score
     assert result["inliers"] < 12
     assert result["inlier_sectors"] < 3
 
@@ -290,7 +291,7 @@ def test_inliers_bunched_in_one_part_of_the_view_are_not_enough(room, centre_vie
     result = verify_panorama_pair(*kp_a, *panorama_keypoints(b), width, height)
     assert result["inliers"] >= 12  # plenty of consistent matches ...
     assert result["inlier_sectors"] <= 2  # ... all in one place
-    assert not result["ok"] and result["reason"].startswith("inliers bunched")
+    assert not result["ok"] and result["reason"].startswith("inliers bunched") and result["reason"] in VERDICTS
 
 
 def test_blank_image_gives_no_keypoints(centre_view):
@@ -298,6 +299,7 @@ def test_blank_image_gives_no_keypoints(centre_view):
     blank_xy, blank_desc = panorama_keypoints(np.zeros_like(image))
     result = verify_panorama_pair(xy, desc, blank_xy, blank_desc, image.shape[1], image.shape[0])
     assert result == {**result, "ok": False, "reason": "no keypoints", "inliers": 0, "matches": 0}
+    assert result["reason"] not in VERDICTS  # nothing to match: the pair is unscorable
     assert result["transform"].shape == (4, 4)
 
 

@@ -29,6 +29,9 @@ from stages.geometry.orb import (DESCRIPTOR_BYTES, _wrap_angle, heading_peaks, m
 
 AZIMUTH_SECTORS = 16
 MIN_INLIER_SECTORS = 3  # ok needs inliers spread over at least this many azimuth sectors
+# Reasons that are a verdict, not a failure: the check ran and found the two images are not one place
+# (a candidate of another street has few matches). Only the others (no keypoints) leave a pair unscorable.
+VERDICTS = ("too few matches", "no model", "too few inliers", "inliers bunched in a narrow part of the view")
 
 
 # ------------------------------------------------------------------------------------------ verification
