@@ -103,3 +103,18 @@ def test_panorama_pairs_below_eps_pass_on_parallax_against_the_temporal_referenc
                                            parallax[keep], reference[keep],
                                            earlier=(np.array([70]), np.array([90]), np.array([0.01])))
     assert accepted.tolist() == [True, False, False, True]
+
+
+def test_parallax_reference_is_the_median_of_the_frames_lag_pairs():
+    from stages.calibrate import parallax_reference
+
+    # temporal checks of 5 frames: lags 1 and 2; 2-4 failed, so frame 4 has no lag-2 check that passed
+    src = np.array([0, 1, 2, 3, 0, 1, 2])
+    dst = np.array([1, 2, 3, 4, 2, 3, 4])
+    parallax = np.array([0.01, 0.01, 0.01, 0.01, 0.10, 0.20, 0.50])
+    ok = np.array([True, True, True, True, True, True, False])
+    reference = parallax_reference(5, src, dst, parallax, ok, lag=2)
+    # frame 0: 0-2 (0.10); 1: 1-3 (0.20); 2: 0-2 only (2-4 failed); 3: 1-3; 4: none -> the median (0.15)
+    np.testing.assert_allclose(reference, [0.10, 0.20, 0.10, 0.20, 0.15], rtol=1e-6)
+    # no check at that lag at all: no reference (verify then accepts on eps only)
+    assert np.isnan(parallax_reference(3, src[:2], dst[:2], parallax[:2], ok[:2], lag=2)).all()
