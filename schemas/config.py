@@ -18,7 +18,8 @@ class Section(BaseModel):
 
 class RunConfig(Section):
     seed: int = Field(0, description="seed of every random choice (sampling, init, augmentation)")
-    epochs: int = Field(3, ge=1, description="training epochs E (train -> expand -> verify -> merge per epoch)")
+    epochs: int = Field(5, ge=1, description="training epochs E (train -> expand -> verify -> merge per epoch); 5: "
+                        "every LiDAR and 2D laser bench case still gained from epochs 4 and 5")
     variant: Literal["tfvpr", "sptm", "sptm+a", "sptm+f", "supervised", "scancontext", "vlad"] = Field(
         "tfvpr", description="preset: tfvpr = sptm+a+f; supervised uses ground-truth poses (upper bound); "
         "scancontext (LiDAR / 2D laser) and vlad (panoramas) are training-free baselines")
