@@ -13,7 +13,6 @@ backbone), taken from RUN/model and fed as `embed` feeds a new sequence (stages/
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 

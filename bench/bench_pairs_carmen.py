@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import os
 import sys
 import time
 from multiprocessing import get_context
@@ -267,7 +265,7 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields."""
     from stages.geometry import correlative as co
     from stages.geometry.sensor_settings import derive_settings, measure_scans
-    from stages.geometry.submaps import build_submap, voxelise_xy
+    from stages.geometry.submaps import voxelise_xy
 
     derived = derive_settings(measure_scans(points), points)
     p = co.params_from_settings(derived, **(params or {}))
