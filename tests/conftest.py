@@ -49,10 +49,12 @@ def lidar40(sim_lidar, tmp_path_factory) -> Path:
     (data / "poses.txt").write_text("\n".join((sim_lidar / "poses.txt").read_text().splitlines()[:40]) + "\n")
     return data
 
+# What keeps a test run of the simulated LiDAR small (every test module that runs the CLI on it uses these):
+# 256 points per scan, 200 null pairs instead of 1,000 (the LiDAR null's calibrate time), small batches.
+SMALL_RUN_SETTINGS = ["--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
+                      "--set", "train.queries_per_batch=8"]
 # The small LiDAR run most modules read (never modify): two epochs so some loop closures get verified.
-SMALL_LIDAR_ARGS = ["--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
-                    "--set", "train.queries_per_batch=8",
-                    "--quiet", "--set", "run.torch_threads=1"]
+SMALL_LIDAR_ARGS = ["--epochs", "2", *SMALL_RUN_SETTINGS, "--quiet", "--set", "run.torch_threads=1"]
 
 
 @pytest.fixture(scope="session")

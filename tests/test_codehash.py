@@ -9,12 +9,11 @@ import sys
 from pathlib import Path
 
 from pipeline import codehash
+from tests.conftest import SMALL_RUN_SETTINGS
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("pipeline", "stages", "schemas")
-SMALL = ["--epochs", "1", "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
-         "--set", "train.queries_per_batch=8",
-         "--set", "run.torch_threads=1", "--set", "run.workers=1"]
+SMALL = ["--epochs", "1", *SMALL_RUN_SETTINGS, "--set", "run.torch_threads=1", "--set", "run.workers=1"]
 
 
 def copy_tree(dst: Path) -> Path:

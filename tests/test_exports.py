@@ -23,6 +23,7 @@ from pipeline import __version__
 from stages import export
 from stages.geometry.se3 import invert_se3, se3_to_xyzrpy
 from stages.io.formats import EDGE_KINDS, edges_schema, frames_schema, read_table
+from tests.conftest import SMALL_RUN_SETTINGS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -264,9 +265,7 @@ def run_without_poses(sim_lidar, tmp_path_factory):
         (dataset / "scans" / scan.name).symlink_to(scan)
     run_dir = tmp_path_factory.getbasetemp() / "shared-runs" / "noposes-sptm"
     # not --quiet: the skip is announced at info level
-    result = cli("run", dataset, "--out", run_dir, "--variant", "sptm", "--epochs", "1",
-                 "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
-                 "--set", "train.queries_per_batch=8",
+    result = cli("run", dataset, "--out", run_dir, "--variant", "sptm", "--epochs", "1", *SMALL_RUN_SETTINGS,
                  "--set", "net.point_widths=[16,32]", "--set", "net.out_dim=32", "--set", "net.clusters=4",
                  *ONE_THREAD)
     return run_dir, result

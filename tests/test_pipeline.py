@@ -10,11 +10,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from tests.conftest import SMALL_RUN_SETTINGS
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = ["--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
-        "--set", "train.queries_per_batch=8",
-        "--set", "run.torch_threads=1", "--quiet"]
+FAST = ["--epochs", "2", *SMALL_RUN_SETTINGS, "--set", "run.torch_threads=1", "--quiet"]
 
 
 def cli(*args, cwd=None, timeout=600):

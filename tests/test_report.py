@@ -10,6 +10,7 @@ import pytest
 from schemas.errors import PipelineError
 from stages.evaluation.report import (plot_edges, plot_metric_curves, plot_query_examples,
                            plot_trajectory_values, write_html_report)
+from tests.conftest import SMALL_RUN_SETTINGS
 
 
 def loop_trajectory(n=120):
@@ -217,8 +218,7 @@ def run_without_ground_truth(sim_lidar, tmp_path_factory):
         (dataset / "scans" / scan.name).symlink_to(scan)
     run_dir = tmp_path_factory.mktemp("nogt-run") / "run"
     result = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(dataset), "--out", str(run_dir),
-                             "--epochs", "2", "--set", "ingest.lidar_points=256", "--set", "verify.null_pairs=200",
-                             "--set", "train.queries_per_batch=8", "--set", "run.torch_threads=1"],
+                             "--epochs", "2", *SMALL_RUN_SETTINGS, "--set", "run.torch_threads=1"],
                             capture_output=True, text=True, cwd=root, timeout=900,
                             env=dict(os.environ, PYTHONPATH=str(root)))
     assert result.returncode == 0, result.stderr
