@@ -213,6 +213,13 @@ class VerifyConfig(Section):
         "on the CARMEN full runs 99.6-100 % correct but coverage 68 / 53 / 3 % on fhw / freiburg-campus / csail "
         "against 74 / 60 / 21 % for margin, see README)")
     null_pairs: int = Field(1000, ge=20, description="threshold_rule = null: null pairs scored per sequence")
+    lidar_submap_radius: float = Field(3.0, ge=0, description="metres of travel; 3D LiDAR, threshold_rule = null: "
+                                       "the later frame of a pair is registered against the earlier frame's local "
+                                       "submap, the frame and its temporal neighbours this close along the chained "
+                                       "registrations (calibrate), and the null is scored the same way; 0 = scan "
+                                       "against scan (README: submaps for 3D LiDAR)")
+    lidar_submap_max_frames: int = Field(3, ge=0, description="3D LiDAR submaps: at most this many neighbours "
+                                         "each way; pairs this close in time are checked scan against scan")
     submap_radius: float = Field(10.0, gt=0, description="metres of travel; 2D laser submaps hold the temporal "
                                  "neighbours this close along the chained registrations")
     submap_max_frames: int = Field(12, ge=0, description="2D laser submaps: at most this many neighbours each way")

@@ -14,17 +14,19 @@ from pathlib import Path
 from statistics import NormalDist
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stages.learning.labels import load_labels
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
+from stages.geometry.submaps import build_lidar_submap
 from stages.geometry.paircheck2d import (NULL_NEAR_WINDOW, NULL_SEED, calibrate_planar, failure_warning, null_pairs,
                                          reason_counts, uses_correlative)
 
-VERSION = 7  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
+VERSION = 8  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
 # 5: the null records likelihood and margin, both thresholds (null_thresholds.json); 6: 3D LiDAR threshold from a mirror null;
-# 7: panoramas' parallax reference
-SECTIONS = ("verify",)
+# 7: panoramas' parallax reference; 8: 3D LiDAR local submaps, the null scored against them
+SECTIONS = ("verify", "ingest")  # ingest: the voxel and normal settings 3D LiDAR submaps are prepared with
 
 RULES = {"min": np.min, "mean": np.mean, "median": np.median, "max": np.max}
 
@@ -84,12 +86,46 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         summary["parallax_reference_median_deg"] = (round(float(np.degrees(np.median(reference))), 3)
                                                     if np.isfinite(reference).any() else None)
     if store.modality == "lidar" and cfg["threshold_rule"] == "null":
+        if cfg["lidar_submap_radius"] > 0:
+            summary.update(write_lidar_submaps(store, table, cfg, conf["ingest"], out))
+            store = store.with_submaps(out, int(cfg["lidar_submap_max_frames"]))
         threshold, null_summary = lidar_null_threshold(store, inputs["frames"], cfg, out, env)
         np.save(out / "eps_tfvpr.npy", eps)  # the paper's eps_i, kept beside it for comparison
         eps = np.full(n, threshold, dtype=np.float32)
         summary.update(threshold_rule="null", **null_summary)
     np.save(out / "eps.npy", eps)
     return summary
+
+
+def write_lidar_submaps(store: FrameStore, temporal: pa.Table, cfg: dict, ingest_cfg: dict, out: Path) -> dict:
+    """Every 3D LiDAR frame's local submap (submaps.build_lidar_submap) into out/submap_xyz.f32,
+    submap_normals.f32 and submap_offsets.npy, chained along the consecutive temporal registrations that
+    reach verify.min_fitness (a weaker one ends the chain there)."""
+    n = len(store.offsets) - 1
+    src = temporal.column("src").to_numpy()
+    consecutive = temporal.column("dst").to_numpy() == src + 1
+    links = np.tile(np.eye(4), (max(n - 1, 0), 1, 1))
+    link_ok = np.zeros(max(n - 1, 0), dtype=bool)
+    poses = np.array(temporal.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    ok = temporal.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    score = temporal.column("score").to_numpy(zero_copy_only=False)
+    links[src[consecutive]] = poses[consecutive]
+    link_ok[src[consecutive]] = (ok & (score >= float(cfg["min_fitness"])))[consecutive]
+    offsets, sizes = [0], []
+    with open(out / "submap_xyz.f32", "wb") as points, open(out / "submap_normals.f32", "wb") as normals:
+        for i in range(n):
+            xyz, nrm, members = build_lidar_submap(
+                i, lambda j: store.frame(j)[0], links, link_ok, radius=float(cfg["lidar_submap_radius"]),
+                max_frames=int(cfg["lidar_submap_max_frames"]), voxel=float(ingest_cfg["verify_voxel"]),
+                normal_radius=float(ingest_cfg["normal_radius"]), normal_max_nn=int(ingest_cfg["normal_max_nn"]))
+            points.write(xyz.astype(np.float32).tobytes())
+            normals.write(nrm.astype(np.float32).tobytes())
+            offsets.append(offsets[-1] + len(xyz))
+            sizes.append(len(members))
+    np.save(out / "submap_offsets.npy", np.asarray(offsets, dtype=np.int64))
+    return {"submap_frames_median": float(np.median(sizes)) if sizes else 0.0,
+            "submap_points_median": float(np.median(np.diff(offsets))) if n else 0.0,
+            "links_ok_share": float(link_ok.mean()) if len(link_ok) else 0.0}
 
 
 def parallax_reference(n: int, src: np.ndarray, dst: np.ndarray, parallax: np.ndarray, ok: np.ndarray,

@@ -11,10 +11,11 @@ import pyarrow.parquet as pq
 from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
 from stages.geometry.paircheck2d import PlanarStore, failure_warning, null_rule, reason_counts, uses_correlative
 
-VERSION = 5  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+VERSION = 6  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
 # 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
-# earlier epochs' accepted pairs compete for the closest pair of a frame
+# earlier epochs' accepted pairs compete for the closest pair of a frame; 6: 3D LiDAR pairs registered against the
+# earlier frame's local submap
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -109,7 +110,12 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     src = candidates.column("src").to_numpy()
     dst = candidates.column("dst").to_numpy()
     planar = uses_correlative(store.meta, cfg)  # 2D laser: submap against submap, threshold from the null
-    checker = PlanarStore(inputs["frames"], cfg, inputs["calibration"]).using("submap") if planar else store
+    if planar:
+        checker = PlanarStore(inputs["frames"], cfg, inputs["calibration"]).using("submap")
+    elif store.modality == "lidar" and cfg["threshold_rule"] == "null" and cfg["lidar_submap_radius"] > 0:
+        checker = store.with_submaps(inputs["calibration"], int(cfg["lidar_submap_max_frames"]))
+    else:
+        checker = store
     table = run_sharded(checker, pairs_array(src, dst), cfg, out / "shards", env.executor, env.progress,
                         f"verify e{env.epoch}")
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)

@@ -205,8 +205,12 @@ def register_lidar_pair(src_xyz, src_normals, dst_xyz, dst_normals, yaw_seeds: l
 
 
 def register_prepared(source: PreparedCloud, target_cloud: PreparedCloud, yaw_seeds: list[float], *,
-                      max_correspondence: float = 1.0, iterations: int = 30, min_points: int = 50) -> dict:
-    """register_lidar_pair on clouds prepared once (PreparedCloud), e.g. reused across the pairs of a shard."""
+                      max_correspondence: float = 1.0, iterations: int = 30, min_points: int = 50,
+                      transform_seeds: tuple = ()) -> dict:
+    """register_lidar_pair on clouds prepared once (PreparedCloud), e.g. reused across the pairs of a shard.
+
+    transform_seeds: 4x4 initial poses (with a translation, e.g. bev_seed's) tried beside the yaw seeds; with
+    yaw_seeds empty and transform_seeds given, only those are tried."""
     for cleaned, name in ((source, "src"), (target_cloud, "dst")):
         if cleaned.malformed:
             return _rejected(cleaned.reason(name))
@@ -224,8 +228,10 @@ def register_prepared(source: PreparedCloud, target_cloud: PreparedCloud, yaw_se
     # Rank the seeds by the truncated quadratic score mean(max(0, 1 - d^2 / D^2)) of their last coarse
     # pass, which is fitness * (1 - rmse^2 / D^2): overlap counts, but so does how tight it is.
     best_transform, best_score = None, -1.0
-    for seed in _unique_seeds(yaw_seeds):
-        transform = _yaw_transform(seed)
+    starts = [np.asarray(t, np.float64) for t in transform_seeds]
+    if yaw_seeds or not starts:
+        starts += [_yaw_transform(seed) for seed in _unique_seeds(yaw_seeds)]
+    for transform in starts:
         for factor, stage_iterations in COARSE_STAGES:
             distance = factor * max_correspondence
             transform, fitness, rmse = _icp(coarse_source, coarse_target, distance, transform,

@@ -29,6 +29,8 @@ class FrameStore:
         self.meta = json.loads((frames_dir / "meta.json").read_text())
         self.modality = self.meta["modality"]
         self.mirror = False
+        self.sub_offsets = self.sub_xyz = self.sub_normals = None
+        self.submap_span = 0
         if self.modality == "lidar":
             self.offsets = np.load(frames_dir / "verify_offsets.npy")
             self.xyz = np.memmap(frames_dir / "verify_xyz.f32", dtype=np.float32, mode="r").reshape(-1, 3)
@@ -46,6 +48,22 @@ class FrameStore:
             return np.array(self.xyz[a:b]), np.array(self.normals[a:b]), np.array(self.sc[i])
         return np.array(self.kp_xy[a:b]), np.array(self.kp_desc[a:b])
 
+    def with_submaps(self, calibration_dir: Path, max_frames: int) -> "FrameStore":
+        """This store registering each pair's second frame against the first frame's local submap (calibrate's
+        submap_*.f32), where calibrate wrote them; a pair at most max_frames apart keeps scan against scan (the
+        submap would hold the second frame itself)."""
+        if (calibration_dir / "submap_offsets.npy").is_file():
+            self.sub_offsets = np.load(calibration_dir / "submap_offsets.npy")
+            self.sub_xyz = np.memmap(calibration_dir / "submap_xyz.f32", dtype=np.float32, mode="r").reshape(-1, 3)
+            self.sub_normals = np.memmap(calibration_dir / "submap_normals.f32", dtype=np.float32,
+                                         mode="r").reshape(-1, 3)
+            self.submap_span = int(max_frames)
+        return self
+
+    def submap(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = int(self.sub_offsets[i]), int(self.sub_offsets[i + 1])
+        return np.array(self.sub_xyz[a:b]), np.array(self.sub_normals[a:b])
+
     def mirrored(self) -> "FrameStore":
         """This store checking each pair's second frame against the mirror image of its cloud (y -> -y): the
         scene's statistics, but no rigid motion maps one onto the other (calibrate's empirical null)."""
@@ -59,8 +77,10 @@ class FrameStore:
         for start in range(0, len(pairs), shard_pairs):
             shard = pairs[start:start + shard_pairs]
             frames = {int(i): self.frame(int(i)) for i in np.unique(shard)}
+            targets = {} if self.sub_offsets is None else {
+                int(i): self.submap(int(i)) for i in np.unique(shard[np.abs(shard[:, 1] - shard[:, 0]) > self.submap_span, 0])}
             out.append({"modality": self.modality, "pairs": shard, "frames": frames, "params": params,
-                        "mirror": self.mirror,
+                        "mirror": self.mirror, "targets": targets, "submap_span": self.submap_span,
                         "image_size": self.meta.get("gray_size"), "vertical_fov": self.meta.get("vertical_fov")})
         return out
 
@@ -80,6 +100,7 @@ def check_shard(task: dict) -> pa.Table:
         from stages.geometry.icp import PreparedCloud, register_prepared, yaw_seeds_from_scan_context
 
         prepared: dict[tuple[int, bool], tuple] = {}  # a frame is in several pairs: cleaned and converted once
+        targets = {i: PreparedCloud(*cloud_normals) for i, cloud_normals in task.get("targets", {}).items()}
 
         def cloud(i: int, mirror: bool = False) -> tuple:
             """(PreparedCloud, Scan Context) of frame i, or of its mirror image (y -> -y, sectors reversed)."""
@@ -105,6 +126,8 @@ def check_shard(task: dict) -> pa.Table:
         a, b = int(a), int(b)
         if task["modality"] == "lidar":
             (source, sc_b), (target, sc_a) = cloud(b, bool(task.get("mirror"))), cloud(a)
+            if abs(b - a) > task.get("submap_span", 0):
+                target = targets.get(a, target)  # a's local submap, when the task carries one
             seeds = yaw_seeds_from_scan_context(sc_b, sc_a, extra=params["yaw_seeds_extra"])
             res = register_prepared(source, target, seeds, max_correspondence=params["max_correspondence"],
                                     iterations=params["icp_iterations"], min_points=params["min_points"])

@@ -5,11 +5,15 @@ neighbourhood the robot swept while passing shares much more (Cartographer match
 this reason). The neighbours are placed with the temporal registrations (link k maps scan k+1 into scan
 k's frame), chained, and the union is voxelised. A failed link ends the chain on that side.
 
-Planar (x, y) arrays and 3x3 SE(2) matrices; pure functions of plain values.
+Planar (x, y) arrays and 3x3 SE(2) matrices for 2D laser; 4x4 SE(3) links for 3D LiDAR (build_lidar_submap).
+Pure functions of plain values.
 """
 from __future__ import annotations
 
 import numpy as np
+
+from stages.geometry.se3 import invert_se3
+from stages.io.frames import verification_cloud_of_finite
 
 
 def se2(x: float, y: float, yaw: float) -> np.ndarray:
@@ -46,17 +50,20 @@ def submap_members(i: int, links: np.ndarray, link_ok: np.ndarray, radius: float
     """[(j, T_ij)] of frame i's submap (i itself first): frames reached along the temporal chain within
     `radius` metres of travel and at most `max_frames` steps each way; T_ij maps j's points into i's frame.
 
-    links: (N-1, 3, 3), link k maps frame k+1 into frame k; link_ok (N-1,) says which links hold."""
+    links: (N-1, 3, 3) SE(2) or (N-1, 4, 4) SE(3), link k maps frame k+1 into frame k; link_ok (N-1,) says
+    which links hold."""
     n = len(links) + 1
-    members = [(i, np.eye(3))]
+    size = links.shape[-1] if len(links) else 3
+    invert = se2_inv if size == 3 else invert_se3
+    members = [(i, np.eye(size))]
     for direction in (1, -1):
-        t, travel, j = np.eye(3), 0.0, i
+        t, travel, j = np.eye(size), 0.0, i
         for _ in range(max_frames):
             k = j if direction == 1 else j - 1  # the link between j and its next frame that way
             if not 0 <= k < n - 1 or not link_ok[k]:
                 break
-            step = links[k] if direction == 1 else se2_inv(links[k])
-            travel += float(np.hypot(*step[:2, 2]))
+            step = links[k] if direction == 1 else invert(links[k])
+            travel += float(np.linalg.norm(step[:-1, -1]))
             if travel > radius:
                 break
             t = t @ step
@@ -71,3 +78,15 @@ def build_submap(i: int, scans_xy: list[np.ndarray], links: np.ndarray, link_ok:
     members = submap_members(i, links, link_ok, radius, max_frames)
     pts = np.concatenate([transform_xy(t, scans_xy[j]) for j, t in members]) if members else np.zeros((0, 2))
     return voxelise_xy(pts, voxel), [j for j, _ in members]
+
+
+def build_lidar_submap(i: int, frame_points, links: np.ndarray, link_ok: np.ndarray, *, radius: float,
+                       max_frames: int, voxel: float, normal_radius: float, normal_max_nn: int
+                       ) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(points (K, 3), normals (K, 3), frames held) of 3D LiDAR frame i's submap in i's frame: the downsampled
+    clouds of its members (frame_points(j) -> (M, 3)) moved by the 4x4 links, voxelised again and given fresh
+    normals, as ingest prepares one scan."""
+    members = submap_members(i, links, link_ok, radius, max_frames)
+    pts = np.concatenate([np.asarray(frame_points(j), np.float64) @ t[:3, :3].T + t[:3, 3] for j, t in members])
+    xyz, normals = verification_cloud_of_finite(pts, np.zeros(len(pts)), voxel, np.inf, normal_radius, normal_max_nn)
+    return xyz, normals, [j for j, _ in members]
