@@ -15,7 +15,7 @@ VERSION = 6  # 2: 2D laser scans checked by the correlative matcher against subm
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
 # 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
 # earlier epochs' accepted pairs compete for the closest pair of a frame; 6: 3D LiDAR pairs registered against the
-# earlier frame's local submap
+# earlier frame's local submap, and those that pass against the later frame's too
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -113,7 +113,9 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     if planar:
         checker = PlanarStore(inputs["frames"], cfg, inputs["calibration"]).using("submap")
     elif store.modality == "lidar" and cfg["threshold_rule"] == "null" and cfg["lidar_submap_radius"] > 0:
-        checker = store.with_submaps(inputs["calibration"], int(cfg["lidar_submap_max_frames"]))
+        # the null rule's one threshold: pairs reaching it are confirmed the other way (FrameStore.with_submaps)
+        confirm = float(max(np.nanmax(eps), cfg["min_fitness"])) if np.isfinite(eps).any() else None
+        checker = store.with_submaps(inputs["calibration"], int(cfg["lidar_submap_max_frames"]), confirm)
     else:
         checker = store
     table = run_sharded(checker, pairs_array(src, dst), cfg, out / "shards", env.executor, env.progress,

@@ -63,6 +63,22 @@ def test_a_scan_registered_against_the_earlier_frames_submap():
     # the given poses and these scans disagree by ~0.5 m over a few frames (tests/test_icp.py): as close as
     # scan against scan gets, or closer (measured 0.56 m / 0.5 deg against 0.74 m / 0.6 deg)
     assert moved < 0.6 and turned < 1.5 and moved <= moved_alone + 0.05, (moved, turned, moved_alone, turned_alone)
+    # verify confirms a pair that passes (frames 0 and 3, 2.6 m apart) the other way round, scan 0 against
+    # frame 3's submap: here one that holds only frame 3 itself, then one of another street (40 m off)
+    own = {0: (sub_xyz, sub_normals), 3: scans[3]}
+    elsewhere = {0: (sub_xyz, sub_normals), 3: (scans[3][0] + np.float32([40.0, 0.0, 0.0]), scans[3][1])}
+
+    def confirmed(targets) -> dict:
+        task = {"modality": "lidar", "pairs": np.array([(0, 3)]), "frames": frames, "mirror": False,
+                "params": params, "targets": targets, "submap_span": 2, "confirm_above": 0.5,
+                "image_size": None, "vertical_fov": None}
+        return check_shard(task).to_pylist()[0]
+
+    one_way, both_ways = check((0, 3), own), confirmed(own)
+    assert one_way["ok"] and both_ways["ok"] and 0.5 <= both_ways["score"] <= one_way["score"]
+    assert both_ways["relative_pose"] == one_way["relative_pose"]  # the pose stays the first direction's
+    refuted = confirmed(elsewhere)
+    assert refuted["score"] < 0.5 and refuted["reason"].startswith("the other direction scored"), refuted
     near = check((0, 2), {0: (sub_xyz, sub_normals)})
     assert near["score"] == check((0, 2), {})["score"]  # frame 2 is in 0's submap: scan against scan
     # the submap is in frame 0's coordinates: frame 1's cloud moved by its link lies on it

@@ -7,6 +7,9 @@ the inlier count judges the closure and the motion seeds the registration. Scan 
 give a heading only; this seed also gives the translation, so ICP starts near the answer when the
 revisit is several metres to the side.
 
+Measured against the Scan Context seeds by bench/bench_lidar_checks.py (README): on the simulated drives
+it added nothing to them at 1.5-1.8x the cost and did worse alone, so verify does not use it.
+
 Pure functions of plain arrays (points in each frame's own coordinates).
 """
 from __future__ import annotations

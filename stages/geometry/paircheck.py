@@ -31,6 +31,7 @@ class FrameStore:
         self.mirror = False
         self.sub_offsets = self.sub_xyz = self.sub_normals = None
         self.submap_span = 0
+        self.confirm_above: float | None = None
         if self.modality == "lidar":
             self.offsets = np.load(frames_dir / "verify_offsets.npy")
             self.xyz = np.memmap(frames_dir / "verify_xyz.f32", dtype=np.float32, mode="r").reshape(-1, 3)
@@ -48,10 +49,16 @@ class FrameStore:
             return np.array(self.xyz[a:b]), np.array(self.normals[a:b]), np.array(self.sc[i])
         return np.array(self.kp_xy[a:b]), np.array(self.kp_desc[a:b])
 
-    def with_submaps(self, calibration_dir: Path, max_frames: int) -> "FrameStore":
+    def with_submaps(self, calibration_dir: Path, max_frames: int, confirm_above: float | None = None) -> "FrameStore":
         """This store registering each pair's second frame against the first frame's local submap (calibrate's
         submap_*.f32), where calibrate wrote them; a pair at most max_frames apart keeps scan against scan (the
-        submap would hold the second frame itself)."""
+        submap would hold the second frame itself).
+
+        confirm_above (verify): a pair whose check reaches this fitness (within max_rmse and max_translation)
+        is checked the other way too, the first frame's scan against the second's submap, and scores the
+        lower of the two. A look-alike stretch of street fits a larger map one way more often than both
+        ways (kitti05:1500: the second direction kept 950 of 951 correct acceptances and 1 of 38 wrong)."""
+        self.confirm_above = confirm_above
         if (calibration_dir / "submap_offsets.npy").is_file():
             self.sub_offsets = np.load(calibration_dir / "submap_offsets.npy")
             self.sub_xyz = np.memmap(calibration_dir / "submap_xyz.f32", dtype=np.float32, mode="r").reshape(-1, 3)
@@ -77,10 +84,14 @@ class FrameStore:
         for start in range(0, len(pairs), shard_pairs):
             shard = pairs[start:start + shard_pairs]
             frames = {int(i): self.frame(int(i)) for i in np.unique(shard)}
-            targets = {} if self.sub_offsets is None else {
-                int(i): self.submap(int(i)) for i in np.unique(shard[np.abs(shard[:, 1] - shard[:, 0]) > self.submap_span, 0])}
+            targets = {}
+            if self.sub_offsets is not None:
+                far = shard[np.abs(shard[:, 1] - shard[:, 0]) > self.submap_span]
+                with_submap = far if self.confirm_above is not None else far[:, 0]  # confirming needs both
+                targets = {int(i): self.submap(int(i)) for i in np.unique(with_submap)}
             out.append({"modality": self.modality, "pairs": shard, "frames": frames, "params": params,
                         "mirror": self.mirror, "targets": targets, "submap_span": self.submap_span,
+                        "confirm_above": self.confirm_above,
                         "image_size": self.meta.get("gray_size"), "vertical_fov": self.meta.get("vertical_fov")})
         return out
 
@@ -126,11 +137,21 @@ def check_shard(task: dict) -> pa.Table:
         a, b = int(a), int(b)
         if task["modality"] == "lidar":
             (source, sc_b), (target, sc_a) = cloud(b, bool(task.get("mirror"))), cloud(a)
-            if abs(b - a) > task.get("submap_span", 0):
-                target = targets.get(a, target)  # a's local submap, when the task carries one
+            use_submaps = abs(b - a) > task.get("submap_span", 0) and a in targets
+            if use_submaps:
+                target = targets[a]  # a's local submap
             seeds = yaw_seeds_from_scan_context(sc_b, sc_a, extra=params["yaw_seeds_extra"])
             res = register_prepared(source, target, seeds, max_correspondence=params["max_correspondence"],
                                     iterations=params["icp_iterations"], min_points=params["min_points"])
+            confirm = task.get("confirm_above")
+            if use_submaps and confirm is not None and b in targets and _passes(res, confirm, params):
+                back = register_prepared(cloud(a)[0], targets[b], yaw_seeds_from_scan_context(
+                    sc_a, sc_b, extra=params["yaw_seeds_extra"]), max_correspondence=params["max_correspondence"],
+                    iterations=params["icp_iterations"], min_points=params["min_points"])
+                back_score = back["fitness"] if _passes(back, 0.0, params) else 0.0
+                if back_score < res["fitness"]:
+                    res = {**res, "fitness": back_score,
+                           "reason": "" if back_score >= confirm else f"the other direction scored {back_score:.3f}"}
             score, rmse, inliers = res.get("fitness", 0.0), res.get("rmse", np.nan), -1
         else:
             xy_a, desc_a = frames[a]
@@ -156,8 +177,15 @@ def check_shard(task: dict) -> pa.Table:
     return pa.table(rows, schema=schema)
 
 
+def _passes(res: dict, threshold: float, params: dict) -> bool:
+    """A LiDAR registration verify would accept at this fitness threshold (its RMSE and translation limits)."""
+    return bool(res.get("ok") and res["fitness"] >= threshold and res["rmse"] <= params["max_rmse"]
+                and np.linalg.norm(np.asarray(res["transform"])[:3, 3]) <= params["max_translation"])
+
+
 def check_params(verify_cfg: dict) -> dict:
-    return {"max_correspondence": verify_cfg["max_correspondence"], "icp_iterations": verify_cfg["icp_iterations"],
+    return {"max_rmse": verify_cfg["max_rmse"], "max_translation": verify_cfg["max_translation"],
+            "max_correspondence": verify_cfg["max_correspondence"], "icp_iterations": verify_cfg["icp_iterations"],
             "min_points": verify_cfg["min_points"], "yaw_seeds_extra": 1, "ratio": verify_cfg["ratio"],
             "ransac_threshold_deg": verify_cfg["ransac_threshold_deg"],
             "ransac_iterations": verify_cfg["ransac_iterations"], "min_matches": 12}
