@@ -12,7 +12,8 @@ accept. Submaps are built from the run's own temporal registrations as calibrate
 
 Checks are TARGET/SEED: target scan | submap; seed sc (Scan Context yaw seeds, the default), bev (density
 image + ORB + 2D RANSAC, stages/geometry/bev_seed.py: heading and translation), sc+bev (both tried), sc+bevmap
-(both, the density images of both frames' submaps). Writes bench/results/lidar_checks_<run name>.json.
+(both, the density images of both frames' submaps). Every check is one direction (verify's confirmation the
+other way is left out). Writes bench/results/lidar_checks_<--name or the run folder's name>.json.
 """
 from __future__ import annotations
 
@@ -108,6 +109,7 @@ def main() -> None:
     parser.add_argument("--false", type=int, default=1000, help="false candidates sampled (seeded)")
     parser.add_argument("--checks", nargs="+", default=CHECKS)
     parser.add_argument("--radius", type=float, default=3.0, help="metres: a candidate within it is true")
+    parser.add_argument("--name", default=None, help="results file suffix (default: the run folder's name)")
     args = parser.parse_args()
     o3d.utility.set_max_threads(1)
     run = args.run
@@ -177,7 +179,7 @@ def main() -> None:
                                                       np.array([r["inliers"] for r in res_false], float)), 4)
         report["checks"].append(row)
         print(json.dumps(row), flush=True)
-    out = ROOT / "bench" / "results" / f"lidar_checks_{run.name}.json"
+    out = ROOT / "bench" / "results" / f"lidar_checks_{args.name or run.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"wrote {out}")

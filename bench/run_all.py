@@ -13,6 +13,7 @@ STEPS = [
     ["bench_expand.py"],
     ["bench_scaling.py"],
     ["bench_quality.py"],
+    ["bench_lidar_checks.py", "runs/bench/quality-lidar-300-tfvpr"],  # offline on the run bench_quality made
     ["bench_rosbag.py"],
     ["bench_spacing.py"],
 ]

@@ -67,8 +67,7 @@ def test_verify_is_identical_under_local_and_dask(dask_cluster, small_lidar_run,
     rows = np.arange(0, n - 40, 3)
     pairs = np.unique(np.concatenate([pairs_array(rows, rows + 37),  # arbitrary far pairs, mostly rejected
                                       pairs_array(revisit_src[keep], revisit_dst[keep])]), axis=0)
-    cfg = {"max_correspondence": 1.0, "icp_iterations": 30, "min_points": 50, "ratio": 0.8,
-           "ransac_threshold_deg": 1.0, "ransac_iterations": 500, "shard_pairs": 7}
+    cfg = {**VerifyConfig().model_dump(), "shard_pairs": 7}
     local = run_sharded(store, pairs, cfg, tmp_path / "local", LocalExecutor(2))
     dask = run_sharded(store, pairs, cfg, tmp_path / "dask", dask_cluster)
     assert local.num_rows == len(pairs)
