@@ -40,7 +40,8 @@ def run_on(result: dict) -> str:
     m = result.get("machine")
     if not m:
         return "not recorded"
-    return f"{m.get('cores', m.get('cpus'))} cores, {m.get('date')}, load {m.get('load_avg_1min')}"
+    at = f" at the {m['load_at']}" if m.get("load_at") else ""
+    return f"{m.get('cores', m.get('cpus'))} cores, {m.get('date')}, load {m.get('load_avg_1min')}{at}"
 
 
 def main() -> None:

@@ -216,8 +216,9 @@ class VerifyConfig(Section):
     lidar_submap_radius: float = Field(3.0, ge=0, description="metres of travel; 3D LiDAR, threshold_rule = null: "
                                        "the later frame of a pair is registered against the earlier frame's local "
                                        "submap, the frame and its temporal neighbours this close along the chained "
-                                       "registrations (calibrate), and the null is scored the same way; 0 = scan "
-                                       "against scan (README: submaps for 3D LiDAR)")
+                                       "registrations (calibrate), and the null is scored the same way; a pair "
+                                       "that passes is checked the other way too and scores the lower fitness; "
+                                       "0 = scan against scan (README: local submaps for 3D LiDAR)")
     lidar_submap_max_frames: int = Field(3, ge=0, description="3D LiDAR submaps: at most this many neighbours "
                                          "each way; pairs this close in time are checked scan against scan")
     submap_radius: float = Field(10.0, gt=0, description="metres of travel; 2D laser submaps hold the temporal "
