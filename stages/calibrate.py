@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 from stages.learning.labels import load_labels
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
-from stages.geometry.submaps import build_lidar_submap
+from stages.geometry.submaps import build_lidar_submap, chain_links
 from stages.geometry.paircheck2d import (NULL_NEAR_WINDOW, NULL_SEED, calibrate_planar, failure_warning, null_pairs,
                                          reason_counts, uses_correlative)
 
@@ -104,13 +104,10 @@ def write_lidar_submaps(store: FrameStore, temporal: pa.Table, cfg: dict, ingest
     n = len(store.offsets) - 1
     src = temporal.column("src").to_numpy()
     consecutive = temporal.column("dst").to_numpy() == src + 1
-    links = np.tile(np.eye(4), (max(n - 1, 0), 1, 1))
-    link_ok = np.zeros(max(n - 1, 0), dtype=bool)
     poses = np.array(temporal.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     ok = temporal.column("ok").to_numpy(zero_copy_only=False).astype(bool)
-    score = temporal.column("score").to_numpy(zero_copy_only=False)
-    links[src[consecutive]] = poses[consecutive]
-    link_ok[src[consecutive]] = (ok & (score >= float(cfg["min_fitness"])))[consecutive]
+    strong = ok & (temporal.column("score").to_numpy(zero_copy_only=False) >= float(cfg["min_fitness"]))
+    links, link_ok = chain_links(n, src[consecutive], poses[consecutive], strong[consecutive])
     offsets, sizes = [0], []
     with open(out / "submap_xyz.f32", "wb") as points, open(out / "submap_normals.f32", "wb") as normals:
         for i in range(n):

@@ -111,7 +111,18 @@ def check_shard(task: dict) -> pa.Table:
         from stages.geometry.icp import PreparedCloud, register_prepared, yaw_seeds_from_scan_context
 
         prepared: dict[tuple[int, bool], tuple] = {}  # a frame is in several pairs: cleaned and converted once
-        targets = {i: PreparedCloud(*cloud_normals) for i, cloud_normals in task.get("targets", {}).items()}
+        targets = task.get("targets", {})  # frame -> its submap's (points, normals)
+        prepared_targets: dict[int, PreparedCloud] = {}  # most second frames' submaps are never needed
+
+        def submap(i: int) -> PreparedCloud:
+            if i not in prepared_targets:
+                prepared_targets[i] = PreparedCloud(*targets[i])
+            return prepared_targets[i]
+
+        def register(source: PreparedCloud, target: PreparedCloud, sc_source, sc_target) -> dict:
+            return register_prepared(source, target, yaw_seeds_from_scan_context(
+                sc_source, sc_target, extra=params["yaw_seeds_extra"]), max_correspondence=params["max_correspondence"],
+                iterations=params["icp_iterations"], min_points=params["min_points"])
 
         def cloud(i: int, mirror: bool = False) -> tuple:
             """(PreparedCloud, Scan Context) of frame i, or of its mirror image (y -> -y, sectors reversed)."""
@@ -138,16 +149,10 @@ def check_shard(task: dict) -> pa.Table:
         if task["modality"] == "lidar":
             (source, sc_b), (target, sc_a) = cloud(b, bool(task.get("mirror"))), cloud(a)
             use_submaps = abs(b - a) > task.get("submap_span", 0) and a in targets
-            if use_submaps:
-                target = targets[a]  # a's local submap
-            seeds = yaw_seeds_from_scan_context(sc_b, sc_a, extra=params["yaw_seeds_extra"])
-            res = register_prepared(source, target, seeds, max_correspondence=params["max_correspondence"],
-                                    iterations=params["icp_iterations"], min_points=params["min_points"])
+            res = register(source, submap(a) if use_submaps else target, sc_b, sc_a)
             confirm = task.get("confirm_above")
             if use_submaps and confirm is not None and b in targets and _passes(res, confirm, params):
-                back = register_prepared(cloud(a)[0], targets[b], yaw_seeds_from_scan_context(
-                    sc_a, sc_b, extra=params["yaw_seeds_extra"]), max_correspondence=params["max_correspondence"],
-                    iterations=params["icp_iterations"], min_points=params["min_points"])
+                back = register(target, submap(b), sc_a, sc_b)  # a's scan against b's submap
                 back_score = back["fitness"] if _passes(back, 0.0, params) else 0.0
                 if back_score < res["fitness"]:
                     res = {**res, "fitness": back_score,

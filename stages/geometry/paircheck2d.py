@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from stages.geometry import correlative as co
-from stages.geometry.submaps import build_submap
+from stages.geometry.submaps import build_submap, chain_links
 
 # A consecutive-scan registration scoring lower ends the submap chain there (CARMEN fhw / freiburg-campus:
 # 2 % of the links score below 0.52 / 0.35, the ones > 0.3 m off the corrected poses mostly below 0.4).
@@ -213,13 +213,9 @@ def mark_weak_links(table: pa.Table) -> pa.Table:
 def write_submaps(store: PlanarStore, links: pa.Table, radius: float, max_frames: int, out: Path) -> dict:
     """Every frame's submap from the chained links, voxelised, into out/submap_xy.f32 + submap_offsets.npy."""
     n = store.frames
-    chain = np.tile(np.eye(3), (max(n - 1, 0), 1, 1))
-    chain_ok = np.zeros(max(n - 1, 0), dtype=bool)
-    src = links.column("src").to_numpy()
     poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
-    chain[src] = poses[:, [0, 1, 3]][:, :, [0, 1, 3]]
-    chain_ok[src] = ok
+    chain, chain_ok = chain_links(n, links.column("src").to_numpy(), poses, ok, planar=True)
     scans = [store.scan(i) for i in range(n)]
     offsets, sizes = [0], []
     with open(out / "submap_xy.f32", "wb") as f:

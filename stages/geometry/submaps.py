@@ -45,6 +45,19 @@ def voxelise_xy(xy: np.ndarray, voxel: float) -> np.ndarray:
     return out / counts[:, None]
 
 
+def chain_links(n: int, src: np.ndarray, relative_poses: np.ndarray, ok: np.ndarray, planar: bool = False
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(links, link_ok) for submap_members from registrations of scan src+1 into scan src (4x4 each):
+    (N-1, 3, 3) SE(2) links when planar (x, y, yaw of the 4x4), else (N-1, 4, 4); a link no registration
+    gives is the identity, marked failed."""
+    size = 3 if planar else 4
+    links = np.tile(np.eye(size), (max(n - 1, 0), 1, 1))
+    link_ok = np.zeros(max(n - 1, 0), dtype=bool)
+    links[src] = relative_poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if planar else relative_poses
+    link_ok[src] = ok
+    return links, link_ok
+
+
 def submap_members(i: int, links: np.ndarray, link_ok: np.ndarray, radius: float,
                    max_frames: int) -> list[tuple[int, np.ndarray]]:
     """[(j, T_ij)] of frame i's submap (i itself first): frames reached along the temporal chain within
