@@ -221,6 +221,11 @@ class VerifyConfig(Section):
                                        "0 = scan against scan (README: local submaps for 3D LiDAR)")
     lidar_submap_max_frames: int = Field(3, ge=0, description="3D LiDAR submaps: at most this many neighbours "
                                          "each way; pairs this close in time are checked scan against scan")
+    lidar_registration_window: int = Field(
+        2, ge=1, description="3D LiDAR, threshold_rule = null: calibrate registers each frame with the frames up "
+        "to this many ahead, not all temporal.window neighbours; the submap chain and the odometry use the "
+        "nearest registration that holds, and eps_i (kept for comparison) is not needed (reverse:2000: 3,997 "
+        "instead of 9,985 checks). threshold_rule = tfvpr registers all of them")
     submap_radius: float = Field(10.0, gt=0, description="metres of travel; 2D laser submaps hold the temporal "
                                  "neighbours this close along the chained registrations")
     submap_max_frames: int = Field(12, ge=0, description="2D laser submaps: at most this many neighbours each way")

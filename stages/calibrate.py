@@ -19,15 +19,17 @@ import pyarrow.parquet as pq
 
 from stages.learning.labels import load_labels
 from stages.geometry.paircheck import FrameStore, pairs_array, run_sharded
-from stages.geometry.submaps import build_lidar_submap, chain_links
+from stages.geometry.submaps import chain_links, lidar_submap_chunk
 from stages.geometry.paircheck2d import (NULL_NEAR_WINDOW, NULL_SEED, calibrate_planar, failure_warning, null_pairs,
                                          reason_counts, uses_correlative)
 
-VERSION = 8  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
+VERSION = 9  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
 # 5: the null records likelihood and margin, both thresholds (null_thresholds.json); 6: 3D LiDAR threshold from a mirror null;
-# 7: panoramas' parallax reference; 8: 3D LiDAR local submaps, the null scored against them
+# 7: panoramas' parallax reference; 8: 3D LiDAR local submaps, the null scored against them;
+# 9: 3D LiDAR under the null rule registers frames up to verify.lidar_registration_window apart; ICP's settle step solved from its correspondences
 SECTIONS = ("verify", "ingest")  # ingest: the voxel and normal settings 3D LiDAR submaps are prepared with
 
+SUBMAP_CHUNK_FRAMES = 250  # frames per submap task: 8 tasks for 2,000 frames, each carrying ~2 MB of clouds
 RULES = {"min": np.min, "mean": np.mean, "median": np.median, "max": np.max}
 
 
@@ -64,6 +66,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     indptr, indices = sets["temporal"]
     rows = np.repeat(np.arange(len(indptr) - 1, dtype=np.int64), np.diff(indptr))
     upper = rows < indices  # each undirected temporal pair once
+    if store.modality == "lidar" and cfg["threshold_rule"] == "null":  # no eps_i: the chain and odometry suffice
+        upper &= indices - rows <= int(cfg["lidar_registration_window"])
     pairs = pairs_array(rows[upper], indices[upper])
     table = run_sharded(store, pairs, cfg, out / "shards", env.executor, env.progress, "temporal pairs")
     n = len(indptr) - 1
@@ -87,20 +91,22 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                                                     if np.isfinite(reference).any() else None)
     if store.modality == "lidar" and cfg["threshold_rule"] == "null":
         if cfg["lidar_submap_radius"] > 0:
-            summary.update(write_lidar_submaps(store, table, cfg, conf["ingest"], out))
+            summary.update(write_lidar_submaps(store, table, cfg, conf["ingest"], out, env.executor))
             store = store.with_submaps(out, int(cfg["lidar_submap_max_frames"]))
         threshold, null_summary = lidar_null_threshold(store, inputs["frames"], cfg, out, env)
-        np.save(out / "eps_tfvpr.npy", eps)  # the paper's eps_i, kept beside it for comparison
+        np.save(out / "eps_tfvpr.npy", eps)  # the paper's eps_i (from the nearest neighbours), for comparison
         eps = np.full(n, threshold, dtype=np.float32)
         summary.update(threshold_rule="null", **null_summary)
     np.save(out / "eps.npy", eps)
     return summary
 
 
-def write_lidar_submaps(store: FrameStore, temporal: pa.Table, cfg: dict, ingest_cfg: dict, out: Path) -> dict:
+def write_lidar_submaps(store: FrameStore, temporal: pa.Table, cfg: dict, ingest_cfg: dict, out: Path,
+                        executor=None) -> dict:
     """Every 3D LiDAR frame's local submap (submaps.build_lidar_submap) into out/submap_xyz.f32,
     submap_normals.f32 and submap_offsets.npy, chained along the consecutive temporal registrations that
-    reach verify.min_fitness (a weaker one ends the chain there)."""
+    reach verify.min_fitness (a weaker one ends the chain there). Built in chunks of frames on the executor
+    (normal estimation is most of the cost: 17 s for reverse:2000 in one process)."""
     n = len(store.offsets) - 1
     src = temporal.column("src").to_numpy()
     consecutive = temporal.column("dst").to_numpy() == src + 1
@@ -108,19 +114,25 @@ def write_lidar_submaps(store: FrameStore, temporal: pa.Table, cfg: dict, ingest
     ok = temporal.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     strong = ok & (temporal.column("score").to_numpy(zero_copy_only=False) >= float(cfg["min_fitness"]))
     links, link_ok = chain_links(n, src[consecutive], poses[consecutive], strong[consecutive])
-    offsets, sizes = [0], []
+    reach = int(cfg["lidar_submap_max_frames"])
+    settings = {"radius": float(cfg["lidar_submap_radius"]), "max_frames": reach,
+                "voxel": float(ingest_cfg["verify_voxel"]), "normal_radius": float(ingest_cfg["normal_radius"]),
+                "normal_max_nn": int(ingest_cfg["normal_max_nn"])}
+    tasks = [{"first": lo, "last": min(lo + SUBMAP_CHUNK_FRAMES, n), "links": links, "link_ok": link_ok,
+              "settings": settings,
+              "clouds": {j: store.frame(j)[0] for j in range(max(0, lo - reach), min(lo + SUBMAP_CHUNK_FRAMES + reach, n))}}
+             for lo in range(0, n, SUBMAP_CHUNK_FRAMES)]
+    results = executor.map(lidar_submap_chunk, tasks) if executor is not None else map(lidar_submap_chunk, tasks)
+    offsets, sizes = [np.zeros(1, np.int64)], []
     with open(out / "submap_xyz.f32", "wb") as points, open(out / "submap_normals.f32", "wb") as normals:
-        for i in range(n):
-            xyz, nrm, members = build_lidar_submap(
-                i, lambda j: store.frame(j)[0], links, link_ok, radius=float(cfg["lidar_submap_radius"]),
-                max_frames=int(cfg["lidar_submap_max_frames"]), voxel=float(ingest_cfg["verify_voxel"]),
-                normal_radius=float(ingest_cfg["normal_radius"]), normal_max_nn=int(ingest_cfg["normal_max_nn"]))
+        for xyz, nrm, counts, members in results:  # in frame order
             points.write(xyz.astype(np.float32).tobytes())
             normals.write(nrm.astype(np.float32).tobytes())
-            offsets.append(offsets[-1] + len(xyz))
-            sizes.append(len(members))
-    np.save(out / "submap_offsets.npy", np.asarray(offsets, dtype=np.int64))
-    return {"submap_frames_median": float(np.median(sizes)) if sizes else 0.0,
+            offsets.append(offsets[-1][-1] + np.cumsum(counts))
+            sizes.append(members)
+    offsets, sizes = np.concatenate(offsets), np.concatenate(sizes) if sizes else np.zeros(0)
+    np.save(out / "submap_offsets.npy", offsets.astype(np.int64))
+    return {"submap_frames_median": float(np.median(sizes)) if len(sizes) else 0.0,
             "submap_points_median": float(np.median(np.diff(offsets))) if n else 0.0,
             "links_ok_share": float(link_ok.mean()) if len(link_ok) else 0.0}
 

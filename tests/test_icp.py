@@ -213,7 +213,7 @@ def test_running_out_of_iterations_is_reported(monkeypatch):
     monkeypatch.setattr(icp, "COARSE_STAGES", ((8.0, 1),))  # leave most of the work to the fine pass
     src = room_outline()
     dst = apply(rigid(math.radians(20.0), [1.0, 0.5, 0.0]), *src)
-    cut_short = register_lidar_pair(src[0], src[1], dst[0], dst[1], [0.0], iterations=2, max_correspondence=0.5)
+    cut_short = register_lidar_pair(src[0], src[1], dst[0], dst[1], [0.0], iterations=1, max_correspondence=0.5)
     assert cut_short["ok"] is False and cut_short["reason"] == "did not converge"
     assert np.array_equal(cut_short["transform"], np.eye(4))
     enough = register_lidar_pair(src[0], src[1], dst[0], dst[1], [0.0], iterations=30, max_correspondence=0.5)

@@ -113,7 +113,34 @@ def _icp(source, target, distance: float, init: np.ndarray, iterations: int, pla
     result = _reg.registration_icp(source, target, distance, init, _POINT_TO_PLANE, criteria)
     transform = np.asarray(result.transformation)
     # Flat scans: the z / roll / pitch columns of the normal equations are zero, keep the motion in the plane.
-    return (_to_se2(transform) if planar else transform.copy()), result.fitness, result.inlier_rmse
+    return (_to_se2(transform) if planar else transform.copy()), result.fitness, result.inlier_rmse, result
+
+
+def _next_step(source_xyz: np.ndarray, target_xyz: np.ndarray, target_normals: np.ndarray,
+               transform: np.ndarray, correspondences, planar: bool) -> np.ndarray:
+    """The 4x4 update one more point-to-plane ICP iteration would apply after `transform`, from the
+    correspondences ICP found there (open3d's linearisation: rotation Rz Ry Rx of the solved angles).
+
+    Solving it here instead of calling registration_icp once more saves that call's KD-tree build of the
+    target (a sixth of a LiDAR check's time on reverse:2000 submaps)."""
+    pairs = np.asarray(correspondences)
+    if len(pairs) < 6:
+        return np.eye(4)
+    p = source_xyz[pairs[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
+    n = target_normals[pairs[:, 1]]
+    residual = np.einsum("ij,ij->i", p - target_xyz[pairs[:, 1]], n)
+    jacobian = np.hstack([np.cross(p, n), n])  # d residual / d (rx, ry, rz, tx, ty, tz)
+    columns = [2, 3, 4] if planar else list(range(6))  # flat scans: yaw, x, y (the others are zero)
+    j = jacobian[:, columns]
+    solved, *_ = np.linalg.lstsq(j.T @ j, -j.T @ residual, rcond=None)
+    x = np.zeros(6)
+    x[columns] = solved
+    (cx, cy, cz), (sx, sy, sz) = np.cos(x[:3]), np.sin(x[:3])
+    update = np.eye(4)
+    update[:3, :3] = (np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+                      @ np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]]))
+    update[:3, 3] = x[3:]
+    return update
 
 
 def _unique_seeds(yaw_seeds) -> list[float]:
@@ -234,26 +261,27 @@ def register_prepared(source: PreparedCloud, target_cloud: PreparedCloud, yaw_se
     for transform in starts:
         for factor, stage_iterations in COARSE_STAGES:
             distance = factor * max_correspondence
-            transform, fitness, rmse = _icp(coarse_source, coarse_target, distance, transform,
-                                            stage_iterations, planar)
+            transform, fitness, rmse, _ = _icp(coarse_source, coarse_target, distance, transform,
+                                               stage_iterations, planar)
         score = fitness * (1.0 - (rmse / distance) ** 2)
         if score > best_score:
             best_transform, best_score = transform, score
 
-    # Fine pass, then one more iteration: its scores are reported, its step says whether ICP had settled.
-    transform, _, _ = _icp(fine_source, target, max_correspondence, best_transform, max(1, iterations - 1),
-                           planar)
-    final, fitness, rmse = _icp(fine_source, target, max_correspondence, transform, 1, planar)
+    # Fine pass; the step one more iteration would take says whether ICP had settled.
+    transform, fitness, rmse, fine = _icp(fine_source, target, max_correspondence, best_transform, iterations,
+                                          planar)
     if fitness <= 0.0:
         return _rejected("no correspondences within max_correspondence")
-    step = np.linalg.inv(transform) @ final
+    update = _next_step(np.asarray(fine_source.points), np.asarray(target.points), np.asarray(target.normals),
+                        np.asarray(fine.transformation), fine.correspondence_set, planar)
+    step = np.linalg.inv(transform) @ update @ transform
     step_angle = math.acos(max(-1.0, min(1.0, (np.trace(step[:3, :3]) - 1.0) / 2.0)))
     moved = np.linalg.norm(step[:3, 3])
     if moved > CONVERGED_STEP_FRACTION * max_correspondence or step_angle > CONVERGED_STEP_RAD:
         result = _rejected("did not converge")
         result.update(fitness=float(fitness), rmse=float(rmse))
         return result
-    final = final.copy()
+    final = transform.copy()
     final[2, 3] += z_offset
     return {"ok": True, "reason": "", "fitness": float(fitness), "rmse": float(rmse),
             "transform": final, "yaw": yaw_of(final)}

@@ -103,3 +103,16 @@ def build_lidar_submap(i: int, frame_points, links: np.ndarray, link_ok: np.ndar
     pts = np.concatenate([np.asarray(frame_points(j), np.float64) @ t[:3, :3].T + t[:3, 3] for j, t in members])
     xyz, normals = verification_cloud_of_finite(pts, np.zeros(len(pts)), voxel, np.inf, normal_radius, normal_max_nn)
     return xyz, normals, [j for j, _ in members]
+
+
+def lidar_submap_chunk(task: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """build_lidar_submap for frames task["first"] .. task["last"] - 1 (an executor task: it carries the
+    clouds of those frames and of the neighbours they reach). Returns the points and normals of all of
+    them, back to back, each frame's point count and its member count."""
+    clouds, settings = task["clouds"], task["settings"]
+    built = [build_lidar_submap(i, clouds.__getitem__, task["links"], task["link_ok"], **settings)
+             for i in range(task["first"], task["last"])]
+    if not built:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return (np.concatenate([xyz for xyz, _, _ in built]), np.concatenate([nrm for _, nrm, _ in built]),
+            np.array([len(xyz) for xyz, _, _ in built], np.int64), np.array([len(m) for _, _, m in built], np.int64))
