@@ -101,6 +101,13 @@ class NetConfig(Section):
         "descriptor; fourier = the magnitudes of the first 16 terms of its DFT around the azimuth per channel and "
         "row (as DiSCO: invariant to any turn, keeps the layout around the sensor); netvlad = NetVLAD over all "
         "cells in any order (before issue 13's fourier pooling)")
+    rerank_shortlist: int = Field(
+        50, ge=0, description="polar backbone and panoramas: the learned descriptor's nearest this many frames are "
+        "re-ranked by the shift-aligned distance of the CNN feature maps (1 - their best correlation over turns, "
+        "Scan Context's column shift on learned features; stages/retrieval/aligned.py), in expand, tau_i and "
+        "evaluate alike; 0 = plain L2 between descriptors (the paper)")
+    rerank_frequencies: int = Field(16, ge=1, description="aligned re-ranking: azimuth DFT terms kept per feature "
+                                    "row (memory per frame: rows x channels x this complex numbers)")
     bev_widths: list[int] = Field([8, 16, 32, 64], min_length=1, description="bev backbone: C4 group-convolution "
                                   "widths (each x 4 orientations), a 2x2 max-pool between them")
     bev_cells: int = Field(64, ge=2, description="bev backbone input: cells per side of the square image (divisible "

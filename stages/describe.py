@@ -16,11 +16,12 @@ from schemas.errors import PipelineError
 VERSION = 1
 SECTIONS = ()  # the plan passes only the chosen baseline's keys (see plan._baseline_slice)
 SPACE_FILE = "space.json"
+ALIGNED_SPECTRA = "aligned_spectra.npy"  # a learned cylinder network's feature spectra (train)
 
 
 def load_descriptors(entry: Path):
     """What retrieval searches for a train or describe entry: a plain (N, D) array, or a DescriptorSpace
-    when the baseline re-ranks (Scan Context)."""
+    when a shortlist is re-ranked (Scan Context's column shift; a learned cylinder network's aligned maps)."""
     from stages.retrieval.neighbours import DescriptorSpace
 
     descriptors = np.load(entry / "descriptors.npy")
@@ -33,6 +34,12 @@ def load_descriptors(entry: Path):
 
         grids = np.load(entry / "scan_context.npy")
         return DescriptorSpace(descriptors, rerank=ShiftDistance(grids), shortlist=space["shortlist"])
+    if space["variant"] == "aligned":
+        from stages.retrieval.aligned import AlignedFeatureDistance
+
+        spectra = np.load(entry / ALIGNED_SPECTRA)
+        return DescriptorSpace(descriptors, rerank=AlignedFeatureDistance(spectra, space["width"]),
+                               shortlist=space["shortlist"])
     return descriptors
 
 

@@ -124,7 +124,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     closures = None
     if "consistency" in inputs:
         closures = pq.read_table(inputs["consistency"] / "closures.parquet")
-    space = "training_free" if (inputs["model"] / SPACE_FILE).is_file() else "learned"  # a baseline's describe
+    learned = (inputs["model"] / "checkpoint.pt").is_file()  # else a training-free baseline's describe entry
+    space = "learned" if learned else "training_free"
     edges = build_edges(frames.num_rows, descriptors, sets, decisions, {**conf["expand"], "space": space}, closures)
     poses = np.load(frames_dir / "poses.npy") if (frames_dir / "poses.npy").is_file() else None
     export_dir = out / "export"
@@ -138,7 +139,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     # the trained network plus what is needed to preprocess a new sequence the same way
     model_dir = out / "model"
     extra = {"modality": meta["modality"], "ingest": conf["ingest"]}
-    if (inputs["model"] / SPACE_FILE).is_file():  # a training-free baseline: its learned parts, if any
+    if not learned:  # a training-free baseline: its learned parts, if any
         model_dir.mkdir()
         for name in (SPACE_FILE, "vocabulary.npy", "pca.npz"):
             if (inputs["model"] / name).is_file():

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
+from stages.describe import ALIGNED_SPECTRA, SPACE_FILE
 from stages.learning.labels import load_labels
 
-VERSION = 1
+VERSION = 2  # 2: cylinder networks also write their feature maps' azimuth spectra (net.rerank_shortlist)
 SECTIONS = ("train", "net", "ingest")  # ingest: the polar rings' range, for net.polar_shift_m
 
 
@@ -53,7 +54,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     import torch
 
     from stages.learning.nets import network_spec
-    from stages.learning.training import embed, load_checkpoint, make_optimizer, save_checkpoint, train_epoch
+    from stages.learning.training import embed, embed_with_spectra, load_checkpoint, make_optimizer, save_checkpoint, train_epoch
 
     cfg, net = conf["train"], conf["net"]
     meta = json.loads((inputs["frames"] / "meta.json").read_text())
@@ -80,6 +81,14 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                         if modality == "lidar" and net["backbone"] == "polar" else None)
     save_checkpoint(out / "checkpoint.pt", model, optimizer, {"epoch": env.epoch, "seed": conf["seed"]})
     (out / "network.json").write_text(json.dumps(network_spec(model), indent=2))
-    descriptors = embed(model, data, batch_size=cfg["embed_batch"], device=env.device, progress=env.progress)
+    if net["rerank_shortlist"] > 0 and hasattr(model, "pool"):  # a cylinder network: its maps can be turned
+        descriptors, spectra = embed_with_spectra(model, data, net["rerank_frequencies"], batch_size=cfg["embed_batch"],
+                                                  device=env.device, progress=env.progress)
+        np.save(out / ALIGNED_SPECTRA, spectra)
+        width = int(model.features(torch.zeros((1, *data.shape[1:]), device=env.device)).shape[-1])
+        (out / SPACE_FILE).write_text(json.dumps({"variant": "aligned", "shortlist": net["rerank_shortlist"],
+                                                  "width": width}, indent=2))
+    else:
+        descriptors = embed(model, data, batch_size=cfg["embed_batch"], device=env.device, progress=env.progress)
     np.save(out / "descriptors.npy", descriptors.astype(np.float32))
     return {k: (round(v, 5) if isinstance(v, float) else v) for k, v in stats.items()}

@@ -205,9 +205,12 @@ class CylinderNetVLAD(nn.Module):
             images = standardise_per_image(images)
         return self.cnn(images)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        features = self.features(images)
+    def pool(self, features: torch.Tensor) -> torch.Tensor:
+        """The feature map (from `features`) -> the unit descriptor."""
         return self.head(features if self.pooling == "fourier" else features.flatten(2))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.pool(self.features(images))
 
 
 def PanoramaNetVLAD(widths: tuple[int, ...] = (16, 32, 64, 128), clusters: int = 16, out_dim: int = 256,

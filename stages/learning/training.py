@@ -269,10 +269,24 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
             "seconds": seconds, "frames_per_s": frames_embedded / seconds if seconds > 0 else 0.0}
 
 
-@torch.no_grad()
 def embed(model: nn.Module, inputs: np.ndarray, batch_size: int = 64, device: str = "cpu",
           progress: Callable | None = None) -> np.ndarray:
     """Descriptors (N, D) float32 of every frame, in eval mode, `batch_size` frames per forward."""
+    return _embed(model, inputs, batch_size, device, progress, 0)[0]
+
+
+def embed_with_spectra(model: nn.Module, inputs: np.ndarray, frequencies: int, batch_size: int = 64,
+                       device: str = "cpu", progress: Callable | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Descriptors and, from the same forward pass, each frame's feature-map azimuth spectrum (aligned.py's
+    re-ranker): (N, D) float32, (N, rows, frequencies) complex64. Cylinder networks only (they have `pool`)."""
+    return _embed(model, inputs, batch_size, device, progress, frequencies)
+
+
+@torch.no_grad()
+def _embed(model: nn.Module, inputs: np.ndarray, batch_size: int, device: str, progress: Callable | None,
+           frequencies: int) -> tuple[np.ndarray, np.ndarray | None]:
+    from stages.retrieval.aligned import aligned_spectrum
+
     if batch_size < 1:
         raise PipelineError("batch_size must be >= 1", where="embed")
     n_frames = int(inputs.shape[0])
@@ -280,16 +294,26 @@ def embed(model: nn.Module, inputs: np.ndarray, batch_size: int = 64, device: st
     model.to(device)
     model.eval()
     descriptors = np.empty((n_frames, int(getattr(model, "out_dim", 0))), dtype=np.float32)
+    spectra = None
     starts = range(0, n_frames, batch_size)
     if progress is not None:
         starts = progress(starts, total=len(starts), desc="embed")
     try:
         for start in starts:
             stop = min(start + batch_size, n_frames)
-            batch = model(_to_tensor(inputs[start:stop], device)).cpu().numpy()
+            x = _to_tensor(inputs[start:stop], device)
+            if frequencies:
+                features = model.features(x)
+                batch = model.pool(features).cpu().numpy()
+                spectrum = aligned_spectrum(features.cpu().numpy(), frequencies)
+                if spectra is None:
+                    spectra = np.empty((n_frames, *spectrum.shape[1:]), dtype=np.complex64)
+                spectra[start:stop] = spectrum
+            else:
+                batch = model(x).cpu().numpy()
             if descriptors.shape[1] != batch.shape[1]:  # a network without an out_dim attribute
                 descriptors = np.empty((n_frames, batch.shape[1]), dtype=np.float32)
             descriptors[start:stop] = batch
     finally:
         model.train(was_training)
-    return descriptors
+    return descriptors, spectra
