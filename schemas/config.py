@@ -154,6 +154,10 @@ class ExpandConfig(Section):
         "the modality's training-free descriptor (Scan Context for LiDAR / 2D laser, ORB-VLAD for panoramas); "
         "deduplicated, each verified pair records which proposed it")
     training_free_k: int = Field(5, ge=1, description="training_free source: neighbours per frame")
+    learned_distance: Literal["reranked", "l2", "both"] = Field(
+        "both", description="learned source, where the network's shortlist is re-ranked (net.rerank_shortlist): "
+        "which distance tau_i and the neighbours are taken in; reranked = the shift-aligned one, l2 = between "
+        "the descriptors (the paper), both = the union of the two candidate sets (each under its own tau_i)")
 
 
 class VerifyConfig(Section):

@@ -13,9 +13,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stages.learning.labels import load_labels
-from stages.retrieval.neighbours import feature_candidates, pair_distances, top_k_pairs, union_pairs
+from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pair_distances, top_k_pairs,
+                                        union_pairs)
 
-VERSION = 2  # 2: a second, training-free source of candidates; proposed_by
+VERSION = 3  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance
 SECTIONS = ("expand",)
 
 CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32()),
@@ -35,11 +36,17 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     learned = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     tau = np.full(n, np.nan, dtype=np.float32)
     if "learned" in cfg["sources"] or space == "training_free":
-        found = feature_candidates(descriptors, sets["temporal"], sets["nonneg"], top_k=cfg["top_k"],
-                                   tau_rule=cfg["tau_rule"], max_per_frame=cfg["max_candidates_per_frame"],
-                                   exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"],
-                                   chunk=cfg["chunk_frames"], progress=env.progress)
-        learned, tau = (found["src"], found["dst"]), found["tau"]
+        spaces = [descriptors]
+        if isinstance(descriptors, DescriptorSpace) and descriptors.rerank is not None and space == "learned":
+            spaces = {"reranked": [descriptors], "l2": [descriptors.vectors],
+                      "both": [descriptors, descriptors.vectors]}[cfg["learned_distance"]]
+        for searched in spaces:  # tau is that of the first (the distance the retrieved edges use)
+            found = feature_candidates(searched, sets["temporal"], sets["nonneg"], top_k=cfg["top_k"],
+                                       tau_rule=cfg["tau_rule"], max_per_frame=cfg["max_candidates_per_frame"],
+                                       exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"],
+                                       chunk=cfg["chunk_frames"], progress=env.progress)
+            learned = union_pairs(n, learned, (found["src"], found["dst"]))[:2]
+            tau = found["tau"] if searched is spaces[0] else tau
     free = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if "free" in inputs and "training_free" in cfg["sources"]:
         free = top_k_pairs(load_descriptors(inputs["free"]), sets["nonneg"], cfg["training_free_k"],
