@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.retrieval.neighbours import in_pair_chunks
+
 
 def aligned_spectrum(features: np.ndarray, frequencies: int) -> np.ndarray:
     """(B, C, H, W) feature maps -> (B, C * H, F) complex64 azimuth spectra, low-passed to the first F terms
@@ -36,13 +38,10 @@ class AlignedFeatureDistance:
         self.chunk = chunk
 
     def __call__(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        rows, cols = np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)
-        out = np.empty(len(rows), dtype=np.float32)
-        for start in range(0, len(rows), self.chunk):
-            q, c = rows[start:start + self.chunk], cols[start:start + self.chunk]
-            candidates = self.spectra[c]
-            np.conjugate(candidates, out=candidates)
-            product = (self.spectra[q] * candidates).sum(axis=1)
-            similarity = np.fft.irfft(product, n=self.width, axis=1)
-            out[start:start + self.chunk] = 1.0 - similarity.max(axis=1)
-        return out
+        return in_pair_chunks(rows, cols, self.chunk, self._distance)
+
+    def _distance(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
+        candidates = self.spectra[c]
+        np.conjugate(candidates, out=candidates)
+        similarity = np.fft.irfft((self.spectra[q] * candidates).sum(axis=1), n=self.width, axis=1)
+        return 1.0 - similarity.max(axis=1)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.retrieval.neighbours import in_pair_chunks
+
 
 # --------------------------------------------------------------------------- Scan Context
 class ShiftDistance:
@@ -32,15 +34,12 @@ class ShiftDistance:
         self.chunk = chunk
 
     def __call__(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        rows, cols = np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)
-        out = np.empty(len(rows), dtype=np.float32)
-        for start in range(0, len(rows), self.chunk):
-            q, c = rows[start:start + self.chunk], cols[start:start + self.chunk]
-            similarity = np.fft.irfft((self._unit[q] * np.conj(self._unit[c])).sum(axis=1), n=self.sectors, axis=1)
-            shared = np.rint(np.fft.irfft(self._occupied[q] * np.conj(self._occupied[c]), n=self.sectors, axis=1))
-            distance = np.where(shared > 0, 1.0 - similarity / np.maximum(shared, 1), 1.0)
-            out[start:start + self.chunk] = distance.min(axis=1)
-        return out
+        return in_pair_chunks(rows, cols, self.chunk, self._distance)
+
+    def _distance(self, q: np.ndarray, c: np.ndarray) -> np.ndarray:
+        similarity = np.fft.irfft((self._unit[q] * np.conj(self._unit[c])).sum(axis=1), n=self.sectors, axis=1)
+        shared = np.rint(np.fft.irfft(self._occupied[q] * np.conj(self._occupied[c]), n=self.sectors, axis=1))
+        return np.where(shared > 0, 1.0 - similarity / np.maximum(shared, 1), 1.0).min(axis=1)
 
 
 def scan_context_keys(grids: np.ndarray) -> np.ndarray:

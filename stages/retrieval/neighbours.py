@@ -47,6 +47,16 @@ class DescriptorSpace:
         return idx, dist
 
 
+def in_pair_chunks(rows: np.ndarray, cols: np.ndarray, chunk: int,
+                   distance: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> np.ndarray:
+    """float32 distance(rows, cols) computed `chunk` pairs at a time (the re-rankers gather per-pair arrays)."""
+    rows, cols = np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)
+    out = np.empty(len(rows), dtype=np.float32)
+    for start in range(0, len(rows), chunk):
+        out[start:start + chunk] = distance(rows[start:start + chunk], cols[start:start + chunk])
+    return out
+
+
 def as_space(descriptors) -> DescriptorSpace:
     return descriptors if isinstance(descriptors, DescriptorSpace) else DescriptorSpace(np.asarray(descriptors))
 
