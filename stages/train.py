@@ -54,7 +54,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     import torch
 
     from stages.learning.nets import network_spec
-    from stages.learning.training import embed, embed_with_spectra, load_checkpoint, make_optimizer, save_checkpoint, train_epoch
+    from stages.learning.training import (embed, embed_with_spectra, load_checkpoint, make_optimizer, save_checkpoint,
+                                          train_epoch)
 
     cfg, net = conf["train"], conf["net"]
     meta = json.loads((inputs["frames"] / "meta.json").read_text())
@@ -82,10 +83,10 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     save_checkpoint(out / "checkpoint.pt", model, optimizer, {"epoch": env.epoch, "seed": conf["seed"]})
     (out / "network.json").write_text(json.dumps(network_spec(model), indent=2))
     if net["rerank_shortlist"] > 0 and hasattr(model, "pool"):  # a cylinder network: its maps can be turned
-        descriptors, spectra = embed_with_spectra(model, data, net["rerank_frequencies"], batch_size=cfg["embed_batch"],
-                                                  device=env.device, progress=env.progress)
+        descriptors, spectra, width = embed_with_spectra(model, data, net["rerank_frequencies"],
+                                                         batch_size=cfg["embed_batch"], device=env.device,
+                                                         progress=env.progress)
         np.save(out / ALIGNED_SPECTRA, spectra)
-        width = int(model.features(torch.zeros((1, *data.shape[1:]), device=env.device)).shape[-1])
         (out / SPACE_FILE).write_text(json.dumps({"variant": "aligned", "shortlist": net["rerank_shortlist"],
                                                   "width": width}, indent=2))
     else:

@@ -43,10 +43,11 @@ def test_embedding_with_spectra_keeps_the_descriptors_and_ranks_a_turned_scan_fi
     clouds = [_cloud(np.random.default_rng(s)) for s in range(6)]
     images = np.stack([polar_image(c, RINGS, SECTORS, 1.0, 50.0) for c in clouds]
                       + [polar_image(_turn(clouds[2], 13 * 2 * np.pi / SECTORS), RINGS, SECTORS, 1.0, 50.0)])
-    descriptors, spectra = embed_with_spectra(model, images, frequencies=8, batch_size=4)
+    descriptors, spectra, width = embed_with_spectra(model, images, frequencies=8, batch_size=4)
     np.testing.assert_allclose(descriptors, embed(model, images, batch_size=4), atol=1e-5)
     assert spectra.shape == (7, 32 * 2, 8) and spectra.dtype == np.complex64  # rows: 12 rings -> 6 -> 3 -> 2
-    space = DescriptorSpace(descriptors, rerank=AlignedFeatureDistance(spectra, SECTORS), shortlist=6)
+    assert width == SECTORS  # the polar network keeps every sector
+    space = DescriptorSpace(descriptors, rerank=AlignedFeatureDistance(spectra, width), shortlist=6)
     idx, dist = knn(space, 3)
     assert idx[6, 0] == 2 and idx[2, 0] == 6 and dist[6, 0] < 1e-4  # the turned scan is its own place
     assert np.all(np.diff(dist[:, :3], axis=1) >= 0)  # best first

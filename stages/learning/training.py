@@ -276,15 +276,16 @@ def embed(model: nn.Module, inputs: np.ndarray, batch_size: int = 64, device: st
 
 
 def embed_with_spectra(model: nn.Module, inputs: np.ndarray, frequencies: int, batch_size: int = 64,
-                       device: str = "cpu", progress: Callable | None = None) -> tuple[np.ndarray, np.ndarray]:
+                       device: str = "cpu", progress: Callable | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Descriptors and, from the same forward pass, each frame's feature-map azimuth spectrum (aligned.py's
-    re-ranker): (N, D) float32, (N, rows, frequencies) complex64. Cylinder networks only (they have `pool`)."""
+    re-ranker): (N, D) float32, (N, rows, frequencies) complex64, and the maps' width (columns around the
+    azimuth). Cylinder networks only (they have `pool`)."""
     return _embed(model, inputs, batch_size, device, progress, frequencies)
 
 
 @torch.no_grad()
 def _embed(model: nn.Module, inputs: np.ndarray, batch_size: int, device: str, progress: Callable | None,
-           frequencies: int) -> tuple[np.ndarray, np.ndarray | None]:
+           frequencies: int) -> tuple[np.ndarray, np.ndarray | None, int]:
     from stages.retrieval.aligned import aligned_spectrum
 
     if batch_size < 1:
@@ -294,7 +295,7 @@ def _embed(model: nn.Module, inputs: np.ndarray, batch_size: int, device: str, p
     model.to(device)
     model.eval()
     descriptors = np.empty((n_frames, int(getattr(model, "out_dim", 0))), dtype=np.float32)
-    spectra = None
+    spectra, width = None, 0
     starts = range(0, n_frames, batch_size)
     if progress is not None:
         starts = progress(starts, total=len(starts), desc="embed")
@@ -306,6 +307,7 @@ def _embed(model: nn.Module, inputs: np.ndarray, batch_size: int, device: str, p
                 features = model.features(x)
                 batch = model.pool(features).cpu().numpy()
                 spectrum = aligned_spectrum(features.cpu().numpy(), frequencies)
+                width = int(features.shape[-1])
                 if spectra is None:
                     spectra = np.empty((n_frames, *spectrum.shape[1:]), dtype=np.complex64)
                 spectra[start:stop] = spectrum
@@ -316,4 +318,4 @@ def _embed(model: nn.Module, inputs: np.ndarray, batch_size: int, device: str, p
             descriptors[start:stop] = batch
     finally:
         model.train(was_training)
-    return descriptors, spectra
+    return descriptors, spectra, width
