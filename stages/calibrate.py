@@ -26,7 +26,8 @@ from stages.geometry.paircheck2d import (NULL_NEAR_WINDOW, NULL_SEED, calibrate_
 VERSION = 9  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
 # 5: the null records likelihood and margin, both thresholds (null_thresholds.json); 6: 3D LiDAR threshold from a mirror null;
 # 7: panoramas' parallax reference; 8: 3D LiDAR local submaps, the null scored against them;
-# 9: 3D LiDAR under the null rule registers frames up to verify.lidar_registration_window apart; ICP's settle step solved from its correspondences
+# 9: 3D LiDAR under the null rule registers frames up to verify.lidar_registration_window apart; ICP's settle step
+# solved from its correspondences
 SECTIONS = ("verify", "ingest")  # ingest: the voxel and normal settings 3D LiDAR submaps are prepared with
 
 SUBMAP_CHUNK_FRAMES = 250  # frames per submap task: 8 tasks for 2,000 frames, each carrying ~2 MB of clouds
@@ -120,7 +121,8 @@ def write_lidar_submaps(store: FrameStore, temporal: pa.Table, cfg: dict, ingest
                 "normal_max_nn": int(ingest_cfg["normal_max_nn"])}
     tasks = [{"first": lo, "last": min(lo + SUBMAP_CHUNK_FRAMES, n), "links": links, "link_ok": link_ok,
               "settings": settings,
-              "clouds": {j: store.frame(j)[0] for j in range(max(0, lo - reach), min(lo + SUBMAP_CHUNK_FRAMES + reach, n))}}
+              "clouds": {j: store.frame(j)[0]
+                         for j in range(max(0, lo - reach), min(lo + SUBMAP_CHUNK_FRAMES + reach, n))}}
              for lo in range(0, n, SUBMAP_CHUNK_FRAMES)]
     results = executor.map(lidar_submap_chunk, tasks) if executor is not None else map(lidar_submap_chunk, tasks)
     offsets, sizes = [np.zeros(1, np.int64)], []

@@ -40,13 +40,13 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         if isinstance(descriptors, DescriptorSpace) and descriptors.rerank is not None and space == "learned":
             spaces = {"reranked": [descriptors], "l2": [descriptors.vectors],
                       "both": [descriptors, descriptors.vectors]}[cfg["learned_distance"]]
-        for searched in spaces:  # tau is that of the first (the distance the retrieved edges use)
-            found = feature_candidates(searched, sets["temporal"], sets["nonneg"], top_k=cfg["top_k"],
-                                       tau_rule=cfg["tau_rule"], max_per_frame=cfg["max_candidates_per_frame"],
-                                       exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"],
-                                       chunk=cfg["chunk_frames"], progress=env.progress)
-            learned = union_pairs(n, learned, (found["src"], found["dst"]))[:2]
-            tau = found["tau"] if searched is spaces[0] else tau
+        found = [feature_candidates(searched, sets["temporal"], sets["nonneg"], top_k=cfg["top_k"],
+                                    tau_rule=cfg["tau_rule"], max_per_frame=cfg["max_candidates_per_frame"],
+                                    exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"],
+                                    chunk=cfg["chunk_frames"], progress=env.progress) for searched in spaces]
+        for candidates in found:
+            learned = union_pairs(n, learned, (candidates["src"], candidates["dst"]))[:2]
+        tau = found[0]["tau"]  # tau.npy: in the first distance searched (the re-ranked one unless l2 alone)
     free = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if "free" in inputs and "training_free" in cfg["sources"]:
         free = top_k_pairs(load_descriptors(inputs["free"]), sets["nonneg"], cfg["training_free_k"],

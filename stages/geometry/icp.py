@@ -137,7 +137,8 @@ def _next_step(source_xyz: np.ndarray, target_xyz: np.ndarray, target_normals: n
     x[columns] = solved
     (cx, cy, cz), (sx, sy, sz) = np.cos(x[:3]), np.sin(x[:3])
     update = np.eye(4)
-    update[:3, :3] = (np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    update[:3, :3] = (np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+                      @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
                       @ np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]]))
     update[:3, 3] = x[3:]
     return update
