@@ -80,6 +80,8 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
     if second:
         nodes.append(_node(describe, conf, {"frames": "ingest"},
                            extra=_baseline_slice(conf, _training_free_for(modality))))
+    propagated = conf.expand.enabled and not training_free and "propagated" in conf.expand.sources and \
+        modality != "panorama"  # panorama odometry has no metric scale to pair frames by
     epochs = []
     for e in range(1, (1 if training_free else conf.run.epochs) + 1):
         if training_free:
@@ -93,8 +95,12 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
         epochs.append(model)
         if conf.expand.enabled:
             deps = {"model": model, "labels": labels, **({"free": "describe"} if second else {})}
-            nodes.append(_node(expand, conf, deps, epoch=e,
-                               extra={"space": "training_free" if training_free else "learned"}))
+            extra = {"space": "training_free" if training_free else "learned"}
+            if propagated and e > 1:  # the closures of earlier epochs, paired around by the odometry
+                deps.update(frames="ingest", calibration="calibrate")
+                extra["odometry"] = {"choice": conf.consistency.odometry,
+                                     "min_fitness": conf.consistency.odometry_min_fitness}
+            nodes.append(_node(expand, conf, deps, epoch=e, extra=extra))
             nodes.append(_node(verify, conf, {"candidates": nodes[-1].id, "frames": "ingest", "labels": labels,
                                               "calibration": "calibrate"}, epoch=e, resumable=True))
             nodes.append(_node(merge, conf, {"labels": labels, "verified": nodes[-1].id}, epoch=e))

@@ -148,12 +148,18 @@ class ExpandConfig(Section):
     exact_max_frames: int = Field(50_000, ge=1, description="above this many frames faiss uses an HNSW index")
     chunk_frames: int = Field(4096, ge=1, description="queries per faiss search call (bounds memory)")
     max_candidates_per_frame: int = Field(10, ge=1, description="candidates kept per frame, nearest first")
-    sources: list[Literal["learned", "training_free"]] = Field(
-        ["learned", "training_free"], min_length=1, description="descriptor spaces that propose candidates: learned "
+    sources: list[Literal["learned", "training_free", "propagated"]] = Field(
+        ["learned", "training_free", "propagated"], min_length=1, description="what proposes candidates: learned "
         "= the epoch's descriptor under tau_i (TF-VPR); training_free = also the top training_free_k neighbours of "
         "the modality's training-free descriptor (Scan Context for LiDAR / 2D laser, ORB-VLAD for panoramas); "
-        "deduplicated, each verified pair records which proposed it")
+        "propagated = the frames around each closure verified in earlier epochs, paired by the odometry "
+        "(LiDAR and 2D laser: panorama odometry has no metric scale); deduplicated, each verified pair records "
+        "which proposed it")
     training_free_k: int = Field(5, ge=1, description="training_free source: neighbours per frame")
+    propagation_window: int = Field(10, ge=1, description="propagated source: frames either side of a verified "
+                                    "closure that are paired with the other visit")
+    propagation_radius: float = Field(3.0, gt=0, description="propagated source: metres; a frame is paired with the "
+                                      "other visit's frame the odometry puts nearest, when it is at most this far")
     learned_distance: Literal["reranked", "l2", "both"] = Field(
         "both", description="learned source, where the network's shortlist is re-ranked (net.rerank_shortlist): "
         "which distance tau_i and the neighbours are taken in; reranked = the shift-aligned one, l2 = between "

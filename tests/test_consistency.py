@@ -20,6 +20,7 @@ from stages import consistency, export  # noqa: E402
 from stages.geometry.paircheck import CHECK_SCHEMA  # noqa: E402
 from stages.geometry.posegraph import se2  # noqa: E402
 from stages.io.formats import frames_schema  # noqa: E402
+from stages.io.odometry import odometry_of  # noqa: E402
 from stages.learning.labels import DECISIONS_SCHEMA, save_labels  # noqa: E402
 from tests.test_posegraph import _inv, loop  # noqa: E402  (the same drifting-loop fixture data)
 
@@ -242,9 +243,9 @@ def test_weak_lidar_registrations_are_no_odometry(tmp_path):
     pq.write_table(pa.table(rows, schema=CHECK_SCHEMA), calib / "temporal_checks.parquet")
     runs = np.zeros(n, np.int64)
     heading = lambda poses: np.degrees(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))  # noqa: E731
-    poses, source, gaps = consistency.odometry_of("registrations", frames_dir, calib, runs, min_fitness=0.5)
+    poses, source, gaps = odometry_of("registrations", frames_dir, calib, runs, min_fitness=0.5)
     assert source == "registrations" and gaps.tolist() == [i == 6 for i in range(n)]
     assert np.abs(heading(poses)).max() < 1e-6
     assert np.allclose(poses[-1][:2, 3], [2.5 * (n - 2), 0.0])  # one step lost at the gap, none turned
-    turned, _, gaps = consistency.odometry_of("registrations", frames_dir, calib, runs, min_fitness=0.0)
+    turned, _, gaps = odometry_of("registrations", frames_dir, calib, runs, min_fitness=0.0)
     assert not gaps.any() and np.abs(heading(turned)[6:]).min() > 90  # without the floor the chain turns

@@ -55,3 +55,63 @@ def test_plan_adds_the_training_free_space_by_default_and_not_when_asked():
     assert nodes(baseline)["expand@1"].conf["space"] == "training_free"
     panorama = {node.id: node for node in build_plan(PipelineConfig(), [], "panorama", True)}
     assert panorama["describe"].conf["variant"] == "vlad"
+
+
+def _out_and_back(n_out: int, spacing_back: float, lane: float = 2.0) -> np.ndarray:
+    """Poses (N, 4, 4) of a straight drive out along x at 1 m a frame and back on the other lane (y = lane),
+    heading turned by 180 degrees, at another spacing."""
+    back = np.arange(n_out - 1, -1, -spacing_back)
+    xs = np.r_[np.arange(n_out, dtype=np.float64), back]
+    poses = np.tile(np.eye(4), (len(xs), 1, 1))
+    poses[:, 0, 3] = xs
+    poses[n_out:, 1, 3] = lane
+    poses[n_out:, :2, :2] = [[-1.0, 0.0], [0.0, -1.0]]
+    return poses
+
+
+def test_one_closure_predicts_the_revisit_around_it_from_both_sides():
+    from stages.retrieval.propagate import propagated_pairs
+
+    truth = _out_and_back(40, 0.8)
+    n = len(truth)
+    drift = truth.copy()  # odometry that is right locally, off by a whole turn and shift between the visits
+    turn = np.eye(4)
+    turn[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+    turn[:3, 3] = [5.0, -7.0, 0.3]
+    drift[40:] = turn @ truth[40:]
+    i, j = 20, 40 + int(round((39 - 20) / 0.8))  # a verified closure between the two visits
+    Z = np.linalg.inv(truth[i]) @ truth[j]
+    a, b, predicted = propagated_pairs(drift, np.zeros(n, np.int64), np.array([i]), np.array([j]), Z[None], window=5,
+                                       radius=3.0)
+    assert np.all(a < b) and (i, j) not in set(zip(a.tolist(), b.tolist()))
+    true_gap = np.linalg.norm(truth[a, :3, 3] - truth[b, :3, 3], axis=1)
+    assert np.allclose(true_gap, predicted) and np.all(true_gap <= 3.0)
+    # every frame within 5 of either end gets its nearest frame of the other visit
+    assert set(range(i - 5, i + 6)) - {i} <= set(a.tolist()) and set(range(j - 5, j + 6)) - {j} <= set(b.tolist())
+    around_i, around_j = np.arange(i - 5, i + 6), np.arange(j - 5, min(j + 6, n))
+
+    def nearest(frame, among):
+        return among[np.argmin(np.linalg.norm(truth[among, :3, 3] - truth[frame, :3, 3], axis=1))]
+
+    for frame, partner in zip(a.tolist(), b.tolist()):  # each pair is the nearest seen from one of its ends
+        assert nearest(frame, around_j) == partner or nearest(partner, around_i) == frame
+    # another recording (run) is not linked by the odometry: nothing crosses into it
+    runs = np.r_[np.zeros(18, np.int64), np.ones(n - 18, np.int64)]
+    a2, b2, _ = propagated_pairs(drift, runs, np.array([i]), np.array([j]), Z[None], window=5, radius=3.0)
+    assert a2.min() >= 18
+    # a tight radius keeps only pairs predicted that close
+    a3, b3, d3 = propagated_pairs(drift, np.zeros(n, np.int64), np.array([i]), np.array([j]), Z[None], window=5,
+                                  radius=2.05)
+    assert 0 < len(a3) < len(a) and d3.max() <= 2.05
+
+
+def test_a_stretch_already_joined_is_not_proposed_again():
+    from stages.learning.labels import pairs_to_csr
+    from stages.retrieval.propagate import joined
+
+    n = 100
+    positives = pairs_to_csr(n, np.array([10, 11]), np.array([80, 81]))  # verified: 10-80 and 11-81
+    pairs = [(10, 81), (11, 80), (10, 85), (12, 81)]
+    a, b = np.array(pairs).T
+    # 12 has no positive near 81: a frame the closures have not reached yet is still proposed
+    assert joined(positives, a, b, reach=1).tolist() == [True, True, False, False]
