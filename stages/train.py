@@ -11,9 +11,10 @@ from pathlib import Path
 import numpy as np
 
 from stages.describe import ALIGNED_SPECTRA, SPACE_FILE
-from stages.learning.labels import load_labels
+from stages.learning.labels import csr_minus, load_labels
 
-VERSION = 2  # 2: cylinder networks also write their feature maps' azimuth spectra (net.rerank_shortlist)
+VERSION = 3  # 2: cylinder networks also write their feature maps' azimuth spectra (net.rerank_shortlist);
+# 3: train.positives
 SECTIONS = ("train", "net", "ingest")  # ingest: the polar rings' range, for net.polar_shift_m
 
 
@@ -79,7 +80,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                         bev_shift=net["bev_shift_m"] / net["bev_radius"] if bev is not None else 0.0,
                         light=cfg["augment_light"],
                         polar_shift=(net["polar_shift_m"], conf["ingest"]["min_range"], conf["ingest"]["max_range"])
-                        if modality == "lidar" and net["backbone"] == "polar" else None)
+                        if modality == "lidar" and net["backbone"] == "polar" else None,
+                        preferred=csr_minus(sets["pos"], sets["temporal"]) if cfg["positives"] == "verified_first" else None)
     save_checkpoint(out / "checkpoint.pt", model, optimizer, {"epoch": env.epoch, "seed": conf["seed"]})
     (out / "network.json").write_text(json.dumps(network_spec(model), indent=2))
     if net["rerank_shortlist"] > 0 and hasattr(model, "pool"):  # a cylinder network: its maps can be turned

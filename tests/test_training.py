@@ -7,7 +7,7 @@ import torch
 
 from schemas.errors import PipelineError
 from stages.learning.nets import build_network
-from stages.learning.training import (_draw_negatives, embed, lazy_triplet_loss, load_checkpoint, make_optimizer,
+from stages.learning.training import (_draw_negatives, draw_positives, embed, lazy_triplet_loss, load_checkpoint, make_optimizer,
                              save_checkpoint, train_epoch)
 
 
@@ -273,3 +273,24 @@ def test_embed_is_batched_eval_and_restores_mode():
     assert whole.shape == (10, 16) and whole.dtype == np.float32 and model.training
     np.testing.assert_allclose(pieces, whole, atol=1e-5)  # eval mode: no batch statistics
     np.testing.assert_allclose(np.linalg.norm(whole, axis=1), 1.0, atol=1e-5)
+
+
+def test_verified_positives_are_drawn_first_when_a_query_has_them():
+    from stages.learning.labels import csr_minus, csr_union, window_csr
+
+    n = 30
+    temporal = window_csr(np.zeros(n, np.int64), 2)
+    positives = csr_union(temporal, np.array([5, 5]), np.array([25, 26]))  # two verified revisits of frame 5
+    preferred = csr_minus(positives, temporal)
+    assert preferred[1][preferred[0][5]:preferred[0][6]].tolist() == [25, 26]
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # frame 5: only its two verified revisits; frame 12 (none verified): its temporal ones
+        assert sorted(draw_positives(5, positives, preferred, 2, rng).tolist()) == [25, 26]
+        drawn = draw_positives(12, positives, preferred, 2, rng)
+        assert len(drawn) == 2 and set(drawn.tolist()) <= {10, 11, 13, 14}
+    # without a preference, temporal and verified positives alike
+    seen = set()
+    for _ in range(50):
+        seen |= set(draw_positives(5, positives, None, 2, rng).tolist())
+    assert seen == {3, 4, 6, 7, 25, 26}
+

@@ -22,7 +22,7 @@ DECISIONS_SCHEMA = pa.schema([
     ("rmse", pa.float32()), ("inliers", pa.int32()), ("threshold", pa.float32()), ("yaw", pa.float32()),
     ("feature_distance", pa.float32()), ("epoch", pa.int32()), ("reason", pa.string()),
     ("relative_pose", pa.list_(pa.float64(), 16)),
-    ("proposed_by", pa.string()),  # learned | training_free | both (expand.sources)
+    ("proposed_by", pa.string()),  # learned | training_free | both | propagated (expand.sources)
     ("parallax", pa.float32()),  # panoramas: the inliers' rotation-compensated parallax, radians (null otherwise)
 ])
 
@@ -75,6 +75,15 @@ def csr_contains(csr: CSR, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     pos = np.searchsorted(code, query)
     pos = np.clip(pos, 0, max(len(code) - 1, 0))
     return (code[pos] == query) if len(code) else np.zeros(len(query), dtype=bool)
+
+
+def csr_minus(csr: CSR, other: CSR) -> CSR:
+    """The entries of csr that other does not hold (e.g. the verified positives: pos less temporal)."""
+    rows, cols = csr_pairs(csr)
+    keep = ~csr_contains(other, rows, cols)
+    indptr = np.zeros(len(csr[0]), dtype=np.int64)
+    np.cumsum(np.bincount(rows[keep], minlength=len(csr[0]) - 1), out=indptr[1:])
+    return indptr, cols[keep]
 
 
 def radius_csr(positions: np.ndarray, radius: float) -> CSR:

@@ -191,12 +191,25 @@ def _padded(rows: list[np.ndarray], width: int) -> tuple[np.ndarray, np.ndarray]
     return index, mask
 
 
+def draw_positives(q: int, positives: tuple[np.ndarray, np.ndarray], preferred: tuple[np.ndarray, np.ndarray] | None,
+                   k: int, rng: np.random.Generator) -> np.ndarray:
+    """Up to k positives of query q (never q itself), from its preferred ones when it has any."""
+    def row_of(csr: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        row = csr[1][csr[0][q]:csr[0][q + 1]]
+        return row[row != q]
+
+    row = row_of(preferred) if preferred is not None else np.zeros(0, np.int64)
+    row = row if len(row) else row_of(positives)
+    return rng.choice(row, size=k, replace=False) if len(row) > k else row
+
+
 def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.ndarray,
                 pos_indptr: np.ndarray, pos_indices: np.ndarray, nonneg_indptr: np.ndarray,
                 nonneg_indices: np.ndarray, *, modality: str, queries_per_batch: int, positives_per_query: int,
                 negatives_per_query: int, margin: float, augment: bool, seed: int, device: str = "cpu",
                 progress: Callable | None = None, bev_shift: float = 0.0, light: float = 0.0,
-                polar_shift: tuple[float, float, float] | None = None) -> dict[str, Any]:
+                polar_shift: tuple[float, float, float] | None = None,
+                preferred: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
     """One pass over every frame that has a positive, as a query, in a seeded random order.
 
     inputs (N, P, 3) lidar or (N, 3, H, W) panorama float32, possibly an np.memmap (read batch by batch).
@@ -204,12 +217,17 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
     plus positives); a valid negative of i is any other frame not in nonneg(i). Per batch the unique frames
     are embedded in one forward and the tuples index that embedding. bev_shift: with augment, BEV images also
     step by up to this fraction of their half-width; polar_shift (metres, min_range, max_range of the rings):
-    with augment, polar images also step by up to that many metres in a random direction."""
+    with augment, polar images also step by up to that many metres in a random direction. preferred (a CSR
+    subset of the positives, e.g. the verified ones): a query that has any draws its positives from those
+    alone, because the lazy triplet loss learns from the closest positive only, and a temporal neighbour
+    drawn beside a revisit from the other lane is always the closer one."""
     started = time.perf_counter()
     _frame_shape(modality, inputs)
     n_frames = int(inputs.shape[0])
     pos_indptr, pos_indices = _check_csr("positives", pos_indptr, pos_indices, n_frames)
     nonneg_indptr, nonneg_indices = _check_csr("non-negatives", nonneg_indptr, nonneg_indices, n_frames)
+    if preferred is not None:
+        preferred = _check_csr("preferred positives", *preferred, n_frames)
     if min(queries_per_batch, positives_per_query, negatives_per_query) < 1:
         raise PipelineError("queries_per_batch, positives_per_query and negatives_per_query must be >= 1",
                             where="train")
@@ -233,10 +251,7 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
         batch_queries = queries[b * queries_per_batch:(b + 1) * queries_per_batch]
         positives = []
         for q in batch_queries:
-            row = pos_indices[pos_indptr[q]:pos_indptr[q + 1]]
-            row = row[row != q]
-            positives.append(rng.choice(row, size=positives_per_query, replace=False)
-                             if len(row) > positives_per_query else row)
+            positives.append(draw_positives(int(q), (pos_indptr, pos_indices), preferred, positives_per_query, rng))
         in_batch = np.unique(np.concatenate([batch_queries, *positives]))
         negatives = [_draw_negatives(int(q), nonneg_indices[nonneg_indptr[q]:nonneg_indptr[q + 1]], in_batch,
                                      negatives_per_query, n_frames, rng) for q in batch_queries]
