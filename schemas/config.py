@@ -139,7 +139,7 @@ class TrainConfig(Section):
                                  "blobs; 1 = the ranges in stages/learning/photometric.py); 0 = roll only")
     embed_batch: int = Field(64, ge=1, description="frames per forward when embedding the sequence")
     positives: Literal["any", "verified_first"] = Field(
-        "any", description="where a query's positives are drawn from: any = all of P_i (the paper); "
+        "verified_first", description="where a query's positives are drawn from: any = all of P_i (the paper); "
         "verified_first = its verified positives when it has any (the lazy triplet loss learns from the closest "
         "positive only, which is a temporal neighbour whenever one is drawn)")
 
