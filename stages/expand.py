@@ -17,9 +17,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from stages.learning.labels import csr_contains, load_labels
-from stages.retrieval.propagate import joined, propagated_pairs
 from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pair_distances, top_k_pairs,
                                         union_pairs)
+from stages.retrieval.propagate import joined, propagated_pairs
 
 VERSION = 4  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
 # 4: the propagated source
@@ -58,32 +58,30 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         free = top_k_pairs(load_descriptors(inputs["free"]), sets["nonneg"], cfg["training_free_k"],
                            exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"], chunk=cfg["chunk_frames"])
     src, dst, proposed = union_pairs(n, learned, free, names=(space, "training_free"))
-    propagated = 0
     if "odometry" in conf:  # plan: the propagated source, from the second epoch on
-        src, dst, proposed, propagated = add_propagated(cfg, conf["odometry"], inputs, sets, decisions, decided,
-                                                        (src, dst, proposed))
+        src, dst, proposed = add_propagated(cfg, conf["odometry"], inputs, sets, decisions, decided,
+                                            (src, dst, proposed))
     distance = pair_distances(descriptors, src, dst) if len(src) else np.zeros(0, np.float32)
     table = pa.table({"src": src, "dst": dst, "feature_distance": distance.astype(np.float32),
                       "proposed_by": pa.array(proposed.tolist(), pa.string())}, schema=CANDIDATES_SCHEMA)
     pq.write_table(table, out / "candidates.parquet")
     np.save(out / "tau.npy", tau)
     counts = {name: int((proposed == name).sum()) for name in ("learned", "training_free", "both", "propagated")}
-    return {"candidates": table.num_rows, "proposed_by": counts, "brute_force_pairs": n * (n - 1) // 2,
-            "propagated_new": propagated}
+    return {"candidates": table.num_rows, "proposed_by": counts, "brute_force_pairs": n * (n - 1) // 2}
 
 
 def add_propagated(cfg: dict, odometry_cfg: dict, inputs: dict[str, Path], sets: dict, decisions: pa.Table,
-                   decided: np.ndarray, pairs: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+                   decided: np.ndarray, pairs: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The pairs the closures accepted so far predict around them (stages.retrieval.propagate), less the
     decided ones, the non-negatives and the stretches already joined; those no descriptor proposed are
-    labelled "propagated". Returns the merged (src, dst, proposed_by) and how many were new."""
+    labelled "propagated". Returns the merged (src, dst, proposed_by)."""
     from stages.io.odometry import odometry_of
 
     src, dst, proposed = pairs
     n = len(sets["pos"][0]) - 1
     accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
     if accepted.num_rows == 0:
-        return src, dst, proposed, 0
+        return src, dst, proposed
     runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy()
     odometry, _, _ = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"],
                                  runs.astype(np.int64), odometry_cfg["min_fitness"])
@@ -98,4 +96,4 @@ def add_propagated(cfg: dict, odometry_cfg: dict, inputs: dict[str, Path], sets:
     merged = np.concatenate([code, a[new] * n + b[new]])
     order = np.argsort(merged, kind="stable")
     labels = np.concatenate([proposed, np.full(int(new.sum()), "propagated", dtype=object)])
-    return merged[order] // n, merged[order] % n, labels[order], int(new.sum())
+    return merged[order] // n, merged[order] % n, labels[order]

@@ -115,3 +115,20 @@ def test_a_stretch_already_joined_is_not_proposed_again():
     a, b = np.array(pairs).T
     # 12 has no positive near 81: a frame the closures have not reached yet is still proposed
     assert joined(positives, a, b, reach=1).tolist() == [True, True, False, False]
+
+
+def test_plan_propagates_from_the_second_epoch_on_and_not_for_panoramas():
+    from pipeline.plan import build_plan
+    from schemas.config import PipelineConfig
+
+    def expands(conf, modality="lidar"):
+        return {node.id: node for node in build_plan(conf, [], modality, True) if node.stage == "expand"}
+
+    default = expands(PipelineConfig())
+    assert "odometry" not in default["expand@1"].conf and "calibration" not in default["expand@1"].deps
+    assert default["expand@2"].deps["calibration"] == "calibrate" and default["expand@2"].conf["odometry"] == {
+        "choice": "auto", "min_fitness": 0.5}
+    assert all("odometry" not in node.conf for node in expands(PipelineConfig(), "panorama").values())
+    off = PipelineConfig()
+    off.expand.sources = ["learned", "training_free"]
+    assert all("odometry" not in node.conf for node in expands(off).values())
