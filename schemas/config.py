@@ -165,7 +165,7 @@ class ExpandConfig(Section):
     propagation_radius: float = Field(3.0, gt=0, description="propagated source: metres; a frame is paired with the "
                                       "other visit's frame the odometry puts nearest, when it is at most this far")
     learned_distance: Literal["reranked", "l2", "both"] = Field(
-        "both", description="learned source, where the network's shortlist is re-ranked (net.rerank_shortlist): "
+        "reranked", description="learned source, where the network's shortlist is re-ranked (net.rerank_shortlist): "
         "which distance tau_i and the neighbours are taken in; reranked = the shift-aligned one, l2 = between "
         "the descriptors (the paper), both = the union of the two candidate sets (each under its own tau_i)")
 
