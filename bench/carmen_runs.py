@@ -48,6 +48,8 @@ def run_figures(run: Path) -> dict:
         keep = np.asarray(ver.column("consistent").to_pylist(), dtype=object) != False  # noqa: E712 (None = unchecked)
         out["verified_consistent_edges"] = int(keep.sum())
         out["precision_1m_consistent"] = edge_precision(pairs[keep], positions, 1.0)["precision"]
+        out["pose_within_1m_consistent"] = float((t_err[keep] <= 1.0).mean()) if keep.any() else None
+        out["revisit_coverage_consistent"] = revisit_coverage(pairs[keep], *gt)
     return out
 
 
