@@ -82,9 +82,9 @@ def add_propagated(cfg: dict, odometry_cfg: dict, inputs: dict[str, Path], sets:
     accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
     if accepted.num_rows == 0:
         return src, dst, proposed
-    runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy()
-    odometry, _, _ = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"],
-                                 runs.astype(np.int64), odometry_cfg["min_fitness"])
+    runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
+    odometry, _, _ = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"], runs,
+                                 odometry_cfg["min_fitness"])
     relative = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     a, b, _ = propagated_pairs(odometry, runs, accepted.column("src").to_numpy(), accepted.column("dst").to_numpy(),
                                relative, cfg["propagation_window"], cfg["propagation_radius"])

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from stages.geometry.se3 import invert_se3
+
 METHODS = ("pcm+gnc", "gnc", "pcm", "none")
 # Levenberg-Marquardt iterations inside each GNC step (GTSAM's default 100): the same verdicts and poses on
 # the CARMEN freiburg campus log (2,008 poses, 756 closures) in a third of the time.
@@ -53,16 +55,6 @@ class ConsistencyResult:
 
 # --------------------------------------------------------------------------------------------------
 # small SE(3) helpers on (..., 4, 4) arrays
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(T)
-    R = T[..., :3, :3]
-    Rt = np.swapaxes(R, -1, -2)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def _angle(R: np.ndarray) -> np.ndarray:
@@ -108,7 +100,7 @@ def chain_odometry(n: int, src: np.ndarray, dst: np.ndarray, relative: np.ndarra
     flip = src > dst
     a, b = np.where(flip, dst, src), np.where(flip, src, dst)
     rel = relative.copy()
-    rel[flip] = _inv(relative[flip])
+    rel[flip] = invert_se3(relative[flip])
     keep = ok & (a != b) & (b - a <= max_gap) & np.isfinite(rel).all(axis=(1, 2))
     runs = np.zeros(n, dtype=np.int64) if runs is None else np.asarray(runs)
     best: dict[int, tuple[int, np.ndarray]] = {}
@@ -136,7 +128,7 @@ def chain_odometry(n: int, src: np.ndarray, dst: np.ndarray, relative: np.ndarra
 def relative_to_first(poses: np.ndarray) -> np.ndarray:
     """Poses expressed in the first frame's coordinates (X_0 = identity)."""
     poses = np.asarray(poses, dtype=np.float64)
-    return _inv(poses[0])[None] @ poses if len(poses) else poses
+    return invert_se3(poses[0])[None] @ poses if len(poses) else poses
 
 
 # --------------------------------------------------------------------------------------------------
@@ -169,8 +161,8 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
     k = len(src)
     rot_only = np.zeros(k, dtype=bool) if rotation_only is None else np.asarray(rotation_only, dtype=bool)
     runs = np.zeros(len(X), dtype=np.int64) if runs is None else np.asarray(runs)
-    W = X[src] @ Z @ _inv(X[dst])  # world-frame correction each closure implies
-    Wi = _inv(W)
+    W = X[src] @ Z @ invert_se3(X[dst])  # world-frame correction each closure implies
+    Wi = invert_se3(W)
     pj = X[dst, :3, 3]
     path = _path_length(X)
     t_dims, r_dims = (2, 1) if dof == 3 else (3, 3)
@@ -302,7 +294,7 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     odo_noise = diag(_sigmas(noise.odom_t, noise.odom_r, dof))
     unknown_step = diag(_sigmas(100.0, math.pi, dof))
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
-    steps = _inv(X[:-1]) @ X[1:]
+    steps = invert_se3(X[:-1]) @ X[1:]
     for i in range(n - 1):
         if runs[i] == runs[i + 1]:
             known.append(graph.size())

@@ -14,16 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from stages.geometry.se3 import invert_se3
+from stages.learning.labels import csr_pairs
+
 CHUNK_CLOSURES = 2048  # closures per vectorised block: K x (2w+1)^2 distances in memory at a time
-
-
-def _inv(T: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(T)
-    R = T[..., :3, :3]
-    out[..., :3, :3] = np.swapaxes(R, -1, -2)
-    out[..., :3, 3] = -np.einsum("...ji,...j->...i", R, T[..., :3, 3])
-    out[..., 3, 3] = 1.0
-    return out
 
 
 def _around(frames: np.ndarray, offsets: np.ndarray, runs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -47,17 +41,18 @@ def propagated_pairs(odometry: np.ndarray, runs: np.ndarray, src: np.ndarray, ds
     src, dst = np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64)
     relative = np.asarray(relative, dtype=np.float64).reshape(-1, 4, 4)
     n = len(odometry)
-    src, dst, relative = np.r_[src, dst], np.r_[dst, src], np.concatenate([relative, _inv(relative)])
+    src, dst, relative = np.r_[src, dst], np.r_[dst, src], np.concatenate([relative, invert_se3(relative)])
     offsets = np.arange(-int(window), int(window) + 1, dtype=np.int64)
     codes, distances = [np.zeros(0, np.int64)], [np.zeros(0, np.float64)]
     for start in range(0, len(src), CHUNK_CLOSURES):
-        i, j, Z = src[start:start + CHUNK_CLOSURES], dst[start:start + CHUNK_CLOSURES], relative[start:start + CHUNK_CLOSURES]
+        block = slice(start, start + CHUNK_CLOSURES)
+        i, j, Z = src[block], dst[block], relative[block]
         a, a_ok = _around(i, offsets, runs)
         b, b_ok = _around(j, offsets, runs)
         # positions in j's coordinates (homogeneous translation columns)
-        from_i = np.einsum("kxy,kwy->kwx", _inv(odometry[i]), odometry[a][..., :, 3])
-        at_a = np.einsum("kxy,kwy->kwx", _inv(Z), from_i)[..., :3]
-        at_b = np.einsum("kxy,kwy->kwx", _inv(odometry[j]), odometry[b][..., :, 3])[..., :3]
+        from_i = np.einsum("kxy,kwy->kwx", invert_se3(odometry[i]), odometry[a][..., :, 3])
+        at_a = np.einsum("kxy,kwy->kwx", invert_se3(Z), from_i)[..., :3]
+        at_b = np.einsum("kxy,kwy->kwx", invert_se3(odometry[j]), odometry[b][..., :, 3])[..., :3]
         gap = np.linalg.norm(at_a[:, :, None, :] - at_b[:, None, :, :], axis=-1)
         gap[~np.broadcast_to(b_ok[:, None, :], gap.shape)] = np.inf
         nearest = np.argmin(gap, axis=2)
@@ -80,9 +75,9 @@ def propagated_pairs(odometry: np.ndarray, runs: np.ndarray, src: np.ndarray, ds
 def joined(positives: tuple[np.ndarray, np.ndarray], src: np.ndarray, dst: np.ndarray, reach: int) -> np.ndarray:
     """(K,) bool: src already has a positive within `reach` frames of dst and dst one within reach of src,
     in the symmetric CSR (indptr, indices sorted per row): that stretch of the revisit is known already."""
-    indptr, indices = positives
-    n = len(indptr) - 1
-    code = np.repeat(np.arange(n, dtype=np.int64), np.diff(indptr)) * n + indices
+    n = len(positives[0]) - 1
+    rows, cols = csr_pairs(positives)
+    code = rows * n + cols
 
     def near(row: np.ndarray, col: np.ndarray) -> np.ndarray:
         lo = row * n + np.clip(col - reach, 0, n - 1)
