@@ -319,6 +319,13 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
         optimizer.setInlierCostThresholdsAtProbability(probability)
         result = optimizer.optimize()
         weights = np.asarray(optimizer.getWeights(), dtype=np.float64)[closure_index]
+        # GNC's short inner solves decide the inliers but can stop short of the minimum when the odometry
+        # starts far off (chained registrations drift tens of metres): finish with plain least squares
+        # over the odometry and the inlier closures, from where GNC ended
+        inliers = gtsam.NonlinearFactorGraph()
+        for f in known + [closure_index[c] for c in np.flatnonzero(weights > 0.5)]:
+            inliers.add(graph.at(f))
+        result = gtsam.LevenbergMarquardtOptimizer(inliers, result).optimize()
     poses = np.stack([_matrix(result.atPose2(i) if dof == 3 else result.atPose3(i), dof) for i in range(n)])
     return poses, weights
 
