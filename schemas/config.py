@@ -234,6 +234,17 @@ class VerifyConfig(Section):
         "on the CARMEN full runs 99.6-100 % correct but coverage 68 / 53 / 3 % on fhw / freiburg-campus / csail "
         "against 74 / 60 / 21 % for margin, see README)")
     null_pairs: int = Field(1000, ge=20, description="threshold_rule = null: null pairs scored per sequence")
+    prior_check: bool = Field(True, description="2D laser, threshold_rule = null: a pair whose relative pose the "
+                              "propagation predicts (expand.sources \"propagated\": a closure and the odometry around "
+                              "it) is also accepted when the matcher's pose agrees with the prediction (prior_translation, "
+                              "prior_rotation_deg) and its likelihood reaches the null's (1 - prior_false_accept_rate) "
+                              "quantile: the prediction, not the margin, rules out the corridor slid along its axis")
+    prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
+                                     "predicted position")
+    prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "
+                                      "predicted heading")
+    prior_false_accept_rate: float = Field(0.1, gt=0, lt=1, description="prior_check: share of the null's pairs "
+                                           "whose likelihood passes (a false pair must also land on the predicted pose)")
     lidar_submap_radius: float = Field(3.0, ge=0, description="metres of travel; 3D LiDAR, threshold_rule = null: "
                                        "the later frame of a pair is registered against the earlier frame's local "
                                        "submap, the frame and its temporal neighbours this close along the chained "

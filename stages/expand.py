@@ -6,7 +6,8 @@ the modality's training-free descriptor (the describe entry: Scan Context ring k
 or ORB-VLAD), which no epoch changes. propagated (from the second epoch on, LiDAR and 2D laser): the frames
 around each closure accepted so far, paired with the other visit by the odometry (stages.retrieval.propagate):
 a revisit is a stretch, and its ends and gaps are what the descriptors missed. Deduplicated; `proposed_by`
-says which source proposed each pair ("propagated" only where no descriptor did)."""
+says which source proposed each pair ("propagated" only where no descriptor did); `predicted_pose` holds the
+relative pose the propagation predicts for a pair (null where it predicts none), for verify's prior check."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -21,12 +22,12 @@ from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pa
                                         union_pairs)
 from stages.retrieval.propagate import joined, propagated_pairs
 
-VERSION = 4  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
-# 4: the propagated source
+VERSION = 5  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
+# 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap
 SECTIONS = ("expand",)
 
 CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32()),
-                               ("proposed_by", pa.string())])
+                               ("proposed_by", pa.string()), ("predicted_pose", pa.list_(pa.float64(), 16))])
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
@@ -58,12 +59,14 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         free = top_k_pairs(load_descriptors(inputs["free"]), sets["nonneg"], cfg["training_free_k"],
                            exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"], chunk=cfg["chunk_frames"])
     src, dst, proposed = union_pairs(n, learned, free, names=(space, "training_free"))
+    predicted = [None] * len(src)
     if "odometry" in conf:  # plan: the propagated source, from the second epoch on
-        src, dst, proposed = add_propagated(cfg, conf["odometry"], inputs, sets, decisions, decided,
-                                            (src, dst, proposed))
+        src, dst, proposed, predicted = add_propagated(cfg, conf["odometry"], inputs, sets, decisions, decided,
+                                                       (src, dst, proposed))
     distance = pair_distances(descriptors, src, dst) if len(src) else np.zeros(0, np.float32)
     table = pa.table({"src": src, "dst": dst, "feature_distance": distance.astype(np.float32),
-                      "proposed_by": pa.array(proposed.tolist(), pa.string())}, schema=CANDIDATES_SCHEMA)
+                      "proposed_by": pa.array(proposed.tolist(), pa.string()),
+                      "predicted_pose": pa.array(predicted, pa.list_(pa.float64(), 16))}, schema=CANDIDATES_SCHEMA)
     pq.write_table(table, out / "candidates.parquet")
     np.save(out / "tau.npy", tau)
     counts = {name: int((proposed == name).sum()) for name in ("learned", "training_free", "both", "propagated")}
@@ -71,29 +74,34 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
 
 
 def add_propagated(cfg: dict, odometry_cfg: dict, inputs: dict[str, Path], sets: dict, decisions: pa.Table,
-                   decided: np.ndarray, pairs: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   decided: np.ndarray, pairs: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
     """The pairs the closures accepted so far predict around them (stages.retrieval.propagate), less the
     decided ones, the non-negatives and the stretches already joined; those no descriptor proposed are
-    labelled "propagated". Returns the merged (src, dst, proposed_by)."""
+    labelled "propagated". Returns the merged (src, dst, proposed_by, predicted pose: 16 numbers or None)."""
     from stages.io.odometry import odometry_of
 
     src, dst, proposed = pairs
     n = len(sets["pos"][0]) - 1
     accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
     if accepted.num_rows == 0:
-        return src, dst, proposed
+        return src, dst, proposed, [None] * len(src)
     runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
-    odometry, _, _ = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"], runs,
-                                 odometry_cfg["min_fitness"])
+    odometry, _, gaps = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"], runs,
+                                    odometry_cfg["min_fitness"])
+    # a frame without a registration breaks the chain: nothing is predicted across it
+    segments = runs * (n + 1) + np.cumsum(gaps)
     relative = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    a, b, _ = propagated_pairs(odometry, runs, accepted.column("src").to_numpy(), accepted.column("dst").to_numpy(),
-                               relative, cfg["propagation_window"], cfg["propagation_radius"])
+    a, b, _, pose = propagated_pairs(odometry, segments, accepted.column("src").to_numpy(),
+                                     accepted.column("dst").to_numpy(), relative, cfg["propagation_window"],
+                                     cfg["propagation_radius"])
     keep = ~np.isin(a * n + b, decided) & ~csr_contains(sets["nonneg"], a, b)
     keep &= ~joined(sets["pos"], a, b, cfg["propagation_window"])
-    a, b = a[keep], b[keep]
+    a, b, pose = a[keep], b[keep], pose[keep]
     code = src * n + dst
     new = ~np.isin(a * n + b, code)
     merged = np.concatenate([code, a[new] * n + b[new]])
     order = np.argsort(merged, kind="stable")
     labels = np.concatenate([proposed, np.full(int(new.sum()), "propagated", dtype=object)])
-    return merged[order] // n, merged[order] % n, labels[order]
+    predicted = np.full(len(merged), None, dtype=object)
+    predicted[np.searchsorted(merged[order], a * n + b)] = list(pose.reshape(-1, 16))
+    return merged[order] // n, merged[order] % n, labels[order], predicted.tolist()

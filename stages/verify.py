@@ -10,13 +10,15 @@ import pyarrow.parquet as pq
 
 from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
 from stages.geometry.paircheck2d import PlanarStore, failure_warning, null_rule, reason_counts, uses_correlative
+from stages.geometry.se3 import invert_se3
 
-VERSION = 7  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+VERSION = 8  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
 # 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
 # earlier epochs' accepted pairs compete for the closest pair of a frame; 6: 3D LiDAR pairs registered against the
 # earlier frame's local submap, and those that pass against the later frame's too; 7: ICP's settle step solved from
-# its correspondences (one open3d call less per check)
+# its correspondences (one open3d call less per check); 8: 2D laser pairs the propagation predicts accepted by
+# their agreement with the predicted pose (verify.prior_check)
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -48,6 +50,18 @@ def accept_planar_both(accepted: np.ndarray, likelihood: np.ndarray, likelihood_
     why = np.asarray(why, dtype=object).copy()
     why[accepted & ~likely] = f"below likelihood threshold ({likelihood_threshold:.3f})"
     return np.asarray(accepted, bool) & likely, why
+
+
+def accept_by_prior(ok: np.ndarray, relative: np.ndarray, predicted: np.ndarray, likelihood: np.ndarray,
+                    likelihood_threshold: float, max_translation: float, max_rotation_deg: float) -> np.ndarray:
+    """(K,) bool: pairs with a predicted relative pose (predicted (K, 4, 4), nan where none) whose matched
+    pose lies within max_translation metres and max_rotation_deg degrees of it and whose likelihood reaches
+    likelihood_threshold. A false pair must both fit the scans and land where the odometry puts the place."""
+    has = np.isfinite(predicted).all(axis=(1, 2))
+    delta = invert_se3(np.where(has[:, None, None], predicted, np.eye(4))) @ relative
+    near = (np.linalg.norm(delta[:, :2, 3], axis=1) <= max_translation) & (
+        np.degrees(np.abs(np.arctan2(delta[:, 1, 0], delta[:, 0, 0]))) <= max_rotation_deg)
+    return np.asarray(ok, bool) & has & near & (np.asarray(likelihood, np.float64) >= likelihood_threshold)
 
 
 def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, score: np.ndarray,
@@ -150,6 +164,19 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                                                limit, why)
             threshold_likelihood = np.full(len(accepted), limit, dtype=np.float32)
             table = table.append_column("threshold_likelihood", pa.array(threshold_likelihood))
+        by_prior = np.zeros(len(accepted), dtype=bool)
+        predicts = "predicted_pose" in candidates.column_names
+        if planar and cfg["threshold_rule"] == "null" and cfg["prior_check"] and predicts:
+            null = np.load(inputs["calibration"] / "null_likelihood.npy")
+            null = null[np.isfinite(null)]
+            limit = float(np.quantile(null, 1 - cfg["prior_false_accept_rate"])) if len(null) else np.inf
+            predicted = np.array([np.full(16, np.nan) if p is None else p
+                                  for p in candidates.column("predicted_pose").to_pylist()]).reshape(-1, 4, 4)
+            by_prior = ~accepted & accept_by_prior(ok, poses, predicted, table.column("likelihood").to_numpy(
+                zero_copy_only=False), limit, cfg["prior_translation"], cfg["prior_rotation_deg"])
+            accepted = accepted | by_prior
+            why[by_prior] = ""
+        table = table.append_column("accepted_by_prior", pa.array(by_prior))
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
     fill = (reasons == "") & (why != "")
     reasons[fill] = why[fill]

@@ -258,6 +258,28 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     assert accepted[is_true].mean() >= 0.2 and accepted[~is_true].mean() <= 0.05
     assert pose_ok[is_true & accepted].all()
     assert (table.threshold.values == table.threshold.values[0]).all()  # one threshold per sequence
+    assert not table.accepted_by_prior.any()  # no candidate carries a predicted pose
+
+    # verify.prior_check: the same pairs with the pose a propagation would predict (the true one for the
+    # revisits, 0.4 m off it; for the far pairs the pose of one of the revisits: a wrong prediction)
+    offset = se2(0.4, 0.0, 0.0)
+    predicted = np.concatenate([gt[is_true] @ offset, gt[np.arange(len(false)) % len(true)]])
+    lifted = np.tile(np.eye(4), (len(pairs), 1, 1))
+    lifted[:, :2, :2], lifted[:, :2, 3] = predicted[:, :2, :2], predicted[:, :2, 2]
+    pq.write_table(pa.table({"src": pairs[:, 0], "dst": pairs[:, 1], "feature_distance": np.zeros(len(pairs),
+                             np.float32), "predicted_pose": pa.array(list(lifted.reshape(-1, 16)),
+                                                                     pa.list_(pa.float64(), 16))}),
+                   tmp_path / "candidates.parquet")
+    prior = tmp_path / "ver_prior"
+    prior.mkdir()
+    verify.main(conf, {"frames": frames, "candidates": tmp_path, "calibration": cal}, prior, _env())
+    with_prior = pq.read_table(prior / "verified.parquet").to_pandas()
+    by_prior = with_prior.accepted_by_prior.values
+    assert (with_prior.accepted.values == (accepted | by_prior)).all() and not (by_prior & accepted).any()
+    # more revisits pass (here 6 of 13 against 3), each with the right pose; a far pair landing on a wrong
+    # prediction that is the typical revisit pose of this ring passes as rarely as under the margin (2 of 137)
+    assert with_prior.accepted.values[is_true].mean() > accepted[is_true].mean()
+    assert pose_ok[by_prior & is_true].all() and by_prior[~is_true].mean() <= 0.05
 
 
 def test_real_carmen_scans_get_a_usable_voxel():

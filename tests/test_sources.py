@@ -81,11 +81,13 @@ def test_one_closure_predicts_the_revisit_around_it_from_both_sides():
     drift[40:] = turn @ truth[40:]
     i, j = 20, 40 + int(round((39 - 20) / 0.8))  # a verified closure between the two visits
     Z = np.linalg.inv(truth[i]) @ truth[j]
-    a, b, predicted = propagated_pairs(drift, np.zeros(n, np.int64), np.array([i]), np.array([j]), Z[None], window=5,
-                                       radius=3.0)
+    a, b, predicted, pose = propagated_pairs(drift, np.zeros(n, np.int64), np.array([i]), np.array([j]), Z[None],
+                                             window=5, radius=3.0)
     assert np.all(a < b) and (i, j) not in set(zip(a.tolist(), b.tolist()))
     true_gap = np.linalg.norm(truth[a, :3, 3] - truth[b, :3, 3], axis=1)
     assert np.allclose(true_gap, predicted) and np.all(true_gap <= 3.0)
+    # the predicted relative pose of each pair is the true one (the drift is the same within a visit)
+    assert np.allclose(pose, np.linalg.inv(truth[a]) @ truth[b], atol=1e-9)
     # every frame within 5 of either end gets its nearest frame of the other visit
     assert set(range(i - 5, i + 6)) - {i} <= set(a.tolist()) and set(range(j - 5, j + 6)) - {j} <= set(b.tolist())
     around_i, around_j = np.arange(i - 5, i + 6), np.arange(j - 5, min(j + 6, n))
@@ -97,11 +99,11 @@ def test_one_closure_predicts_the_revisit_around_it_from_both_sides():
         assert nearest(frame, around_j) == partner or nearest(partner, around_i) == frame
     # another recording (run) is not linked by the odometry: nothing crosses into it
     runs = np.r_[np.zeros(18, np.int64), np.ones(n - 18, np.int64)]
-    a2, b2, _ = propagated_pairs(drift, runs, np.array([i]), np.array([j]), Z[None], window=5, radius=3.0)
+    a2, b2, _, _ = propagated_pairs(drift, runs, np.array([i]), np.array([j]), Z[None], window=5, radius=3.0)
     assert a2.min() >= 18
     # a tight radius keeps only pairs predicted that close
-    a3, b3, d3 = propagated_pairs(drift, np.zeros(n, np.int64), np.array([i]), np.array([j]), Z[None], window=5,
-                                  radius=2.05)
+    a3, b3, d3, _ = propagated_pairs(drift, np.zeros(n, np.int64), np.array([i]), np.array([j]), Z[None], window=5,
+                                     radius=2.05)
     assert 0 < len(a3) < len(a) and d3.max() <= 2.05
 
 

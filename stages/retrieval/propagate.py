@@ -30,9 +30,11 @@ def _around(frames: np.ndarray, offsets: np.ndarray, runs: np.ndarray) -> tuple[
 
 
 def propagated_pairs(odometry: np.ndarray, runs: np.ndarray, src: np.ndarray, dst: np.ndarray,
-                     relative: np.ndarray, window: int, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(src, dst, predicted distance in metres) of the pairs the closures (src, dst, relative) predict,
-    src < dst, deduplicated (the smallest prediction kept); the closures themselves are not repeated.
+                     relative: np.ndarray, window: int, radius: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(src, dst, predicted distance in metres, predicted relative pose (K, 4, 4), inv(X_src) @ X_dst) of the
+    pairs the closures (src, dst, relative) predict, src < dst, deduplicated (the smallest prediction kept);
+    the closures themselves are not repeated.
 
     odometry (N, 4, 4) sensor-to-world in any one frame's coordinates; runs (N,) the recording each frame
     belongs to (the odometry does not link runs); relative (K, 4, 4) with Z = inv(X_src) @ X_dst."""
@@ -43,16 +45,16 @@ def propagated_pairs(odometry: np.ndarray, runs: np.ndarray, src: np.ndarray, ds
     n = len(odometry)
     src, dst, relative = np.r_[src, dst], np.r_[dst, src], np.concatenate([relative, invert_se3(relative)])
     offsets = np.arange(-int(window), int(window) + 1, dtype=np.int64)
-    codes, distances = [np.zeros(0, np.int64)], [np.zeros(0, np.float64)]
+    codes, distances, predicted = [np.zeros(0, np.int64)], [np.zeros(0, np.float64)], [np.zeros((0, 4, 4))]
     for start in range(0, len(src), CHUNK_CLOSURES):
         block = slice(start, start + CHUNK_CLOSURES)
         i, j, Z = src[block], dst[block], relative[block]
         a, a_ok = _around(i, offsets, runs)
         b, b_ok = _around(j, offsets, runs)
-        # positions in j's coordinates (homogeneous translation columns)
-        from_i = np.einsum("kxy,kwy->kwx", invert_se3(odometry[i]), odometry[a][..., :, 3])
-        at_a = np.einsum("kxy,kwy->kwx", invert_se3(Z), from_i)[..., :3]
-        at_b = np.einsum("kxy,kwy->kwx", invert_se3(odometry[j]), odometry[b][..., :, 3])[..., :3]
+        # poses in j's coordinates
+        pose_a = (invert_se3(Z) @ invert_se3(odometry[i]))[:, None] @ odometry[a]
+        pose_b = invert_se3(odometry[j])[:, None] @ odometry[b]
+        at_a, at_b = pose_a[..., :3, 3], pose_b[..., :3, 3]
         gap = np.linalg.norm(at_a[:, :, None, :] - at_b[:, None, :, :], axis=-1)
         gap[~np.broadcast_to(b_ok[:, None, :], gap.shape)] = np.inf
         nearest = np.argmin(gap, axis=2)
@@ -62,14 +64,18 @@ def propagated_pairs(odometry: np.ndarray, runs: np.ndarray, src: np.ndarray, ds
         lo, hi = np.minimum(a, partner)[keep], np.maximum(a, partner)[keep]
         codes.append(lo * n + hi)
         distances.append(best[keep])
-    code, distance = np.concatenate(codes), np.concatenate(distances)
+        a_to_b = invert_se3(pose_a[keep]) @ np.take_along_axis(pose_b, nearest[..., None, None], axis=1)[keep]
+        flipped = (a > partner)[keep]  # the pair is stored as (partner, a): the inverse pose
+        a_to_b[flipped] = invert_se3(a_to_b[flipped])
+        predicted.append(a_to_b)
+    code, distance, pose = np.concatenate(codes), np.concatenate(distances), np.concatenate(predicted)
     given = np.minimum(src, dst) * n + np.maximum(src, dst)
     order = np.lexsort((distance, code))  # per pair, the smallest predicted distance first
-    code, distance = code[order], distance[order]
+    code, distance, pose = code[order], distance[order], pose[order]
     first = np.r_[True, code[1:] != code[:-1]] if len(code) else np.zeros(0, dtype=bool)
-    code, distance = code[first], distance[first]
+    code, distance, pose = code[first], distance[first], pose[first]
     fresh = ~np.isin(code, given)
-    return code[fresh] // n, code[fresh] % n, distance[fresh]
+    return code[fresh] // n, code[fresh] % n, distance[fresh], pose[fresh]
 
 
 def joined(positives: tuple[np.ndarray, np.ndarray], src: np.ndarray, dst: np.ndarray, reach: int) -> np.ndarray:
