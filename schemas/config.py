@@ -282,7 +282,9 @@ class ConsistencyConfig(Section):
         "consistency (PCM, largest consistent set) first; pcm = PCM alone; none = keep all, plain least squares")
     odometry: Literal["auto", "dataset", "registrations"] = Field(
         "auto", description="auto = the dataset's own odometry when it has one (CARMEN, odometry.txt, ROS "
-        "bags), else the chained registrations of consecutive frames (calibrate)")
+        "bags) and it is not the dataset's ground truth (a corrected CARMEN log carries the corrected poses "
+        "there), else the chained registrations of consecutive frames (calibrate); also what closure "
+        "propagation (expand) predicts with")
     odometry_min_fitness: float = Field(
         0.5, ge=0, le=1, description="odometry = registrations, 3D LiDAR: a registration of nearby frames with "
         "a lower ICP fitness is not used (kitti00:1500: one at 0.32 turned the chain by 171 degrees; every "

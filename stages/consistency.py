@@ -20,7 +20,8 @@ from stages.geometry.posegraph import Noise, ate_rigid, check_closures, relative
 from stages.io.odometry import odometry_of, planar_scans
 from stages.learning.labels import load_labels
 
-VERSION = 2  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry
+VERSION = 3  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
+# 3: auto skips a dataset odometry that equals the ground truth
 SECTIONS = ("consistency",)
 CLOSURES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("consistent", pa.bool_()),
                              ("pcm_kept", pa.bool_()), ("gnc_weight", pa.float64())])
@@ -72,6 +73,10 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             summary["odometry_equals_ground_truth"] = True
             env.log.warning("consistency: the dataset's odometry is its ground-truth trajectory (a corrected "
                             "log?): the check is only as independent as that")
+    if cfg["odometry"] == "auto" and source == "registrations" and (frames_dir / "odometry.npy").is_file():
+        summary["dataset_odometry_skipped"] = "equals the ground truth"
+        env.log.info("consistency: the dataset's odometry equals its ground-truth poses (a corrected log?): "
+                     "using the chained registrations instead (consistency.odometry = dataset to use it)")
     # the file holds results only: timings go to the manifest (the returned summary), so the entry is
     # bit-identical wherever it ran (local or dask, killed and resumed)
     (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "seconds"}, indent=2))

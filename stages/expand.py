@@ -23,7 +23,7 @@ from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pa
 from stages.retrieval.propagate import joined, propagated_pairs
 
 VERSION = 5  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
-# 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap
+# 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap, no ground truth as odometry
 SECTIONS = ("expand",)
 
 CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32()),

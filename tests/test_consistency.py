@@ -101,6 +101,15 @@ def test_stage_prefers_the_dataset_odometry_and_refuses_a_missing_one(tmp_path):
     assert np.allclose(np.load(tmp_path / "out" / "odometry.npy"), _inv(gt[0])[None] @ gt)  # first frame = identity
     assert pq.read_table(tmp_path / "out" / "closures.parquet").column("consistent").to_pylist() == good.tolist()
     assert run_stage(tmp_path, inputs, odometry="registrations")["odometry"] == "registrations"
+    # odometry that is the dataset's ground truth (a corrected CARMEN log) is no independent odometry: auto
+    # takes the chained registrations; asked for by name, it is used (and warned about)
+    np.save(inputs["frames"] / "poses.npy", gt)
+    summary = run_stage(tmp_path, inputs)
+    assert summary["odometry"] == "registrations" and summary["dataset_odometry_skipped"] == "equals the ground truth"
+    named = run_stage(tmp_path, inputs, odometry="dataset")
+    assert named["odometry"] == "dataset" and named["odometry_equals_ground_truth"]
+    np.save(inputs["frames"] / "odometry.npy", gt @ se2(0.0, 0.0, 0.01))  # not the ground truth: used
+    assert run_stage(tmp_path, inputs)["odometry"] == "dataset"
     (inputs["frames"] / "odometry.npy").unlink()
     with pytest.raises(ConfigError, match="no odometry"):
         run_stage(tmp_path, inputs, odometry="dataset")

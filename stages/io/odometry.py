@@ -24,9 +24,21 @@ def planar_scans(frames_dir: Path) -> bool:
     return float(z.max() - z.min()) < PLANAR_Z_TOLERANCE
 
 
+def equals_ground_truth(frames_dir: Path, odometry: np.ndarray) -> bool:
+    """The dataset's odometry is its ground-truth trajectory (both in the first frame's coordinates)."""
+    path = frames_dir / "poses.npy"
+    if not path.is_file():
+        return False
+    truth = relative_to_first(np.load(path))
+    return truth.shape == odometry.shape and bool(np.allclose(truth, odometry, atol=1e-6))
+
+
 def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: np.ndarray, min_fitness: float = 0.0
                 ) -> tuple[np.ndarray, str, np.ndarray]:
     """(poses (N,4,4) in the first frame's coordinates, source name, (N,) frames without a registration).
+
+    choice auto: the dataset's odometry, unless it equals the dataset's ground truth and calibrate
+    registered consecutive frames: then the chained registrations (source "registrations").
 
     3D LiDAR registrations below min_fitness are left out: ICP reports the pose it ended at even when
     little of the scan overlaps, and one such step turns the rest of the chain (2D laser links below
@@ -34,7 +46,12 @@ def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: n
     n = len(runs)
     dataset_file = frames_dir / "odometry.npy"
     if choice in ("auto", "dataset") and dataset_file.is_file():
-        return relative_to_first(np.load(dataset_file)), "dataset", np.zeros(n, dtype=bool)
+        odometry = relative_to_first(np.load(dataset_file))
+        registered = calibration is not None and (calibration / "temporal_checks.parquet").is_file()
+        if not (choice == "auto" and registered and equals_ground_truth(frames_dir, odometry)):
+            return odometry, "dataset", np.zeros(n, dtype=bool)
+        # auto: odometry that is the ground truth (a corrected CARMEN log) would check the closures against
+        # the answer and predict propagated pairs from it; the chained registrations are what the run knows
     if choice == "dataset":
         raise ConfigError("consistency.odometry = \"dataset\" but the dataset has no odometry (CARMEN odometry, "
                           "odometry.txt or a ROS bag's odometry topic)", where="consistency.odometry")
