@@ -128,7 +128,8 @@ class NetConfig(Section):
 
 class TrainConfig(Section):
     margin: float = Field(0.2, gt=0, description="lazy triplet margin m (squared L2 distances)")
-    lr: float = Field(1e-4, gt=0, description="Adam learning rate (paper default)")
+    lr: float = Field(3e-4, gt=0, description="Adam learning rate (the paper's 1e-4 trains too slowly for 5 "
+                      "epochs: 3e-4 gave a higher Recall@1 on every bench case, README)")
     weight_decay: float = Field(1e-7, ge=0, description="Adam weight decay (paper default)")
     queries_per_batch: int = Field(16, ge=1, description="queries per batch; all tuples come from one forward")
     positives_per_query: int = Field(2, ge=1, description="positives drawn per query")
