@@ -25,6 +25,9 @@ from stages import (calibrate, consistency, describe, evaluate, expand, export, 
 
 # keys that change how work is split, never its result: kept out of cache keys
 PARALLELISM_KEYS = ("ingest.chunk_frames", "verify.shard_pairs", "expand.chunk_frames")
+# consistency settings the propagation's seed check uses (expand.propagation_seeds = consistent)
+SEED_CHECK_KEYS = {"method", "probability", "odom_sigma_t", "odom_sigma_r", "odom_bias_r", "closure_sigma_t",
+                   "closure_sigma_r"}
 
 
 def _node(module, conf: PipelineConfig, deps: dict[str, str] | None = None, epoch: int | None = None,
@@ -100,6 +103,8 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
                 deps.update(frames="ingest", calibration="calibrate")
                 extra["odometry"] = {"choice": conf.consistency.odometry,
                                      "min_fitness": conf.consistency.odometry_min_fitness}
+                if conf.expand.propagation_seeds == "consistent":  # the seeds checked as the consistency stage does
+                    extra["seed_check"] = conf.consistency.model_dump(include=SEED_CHECK_KEYS)
             nodes.append(_node(expand, conf, deps, epoch=e, extra=extra))
             nodes.append(_node(verify, conf, {"candidates": nodes[-1].id, "frames": "ingest", "labels": labels,
                                               "calibration": "calibrate"}, epoch=e, resumable=True))

@@ -165,6 +165,11 @@ class ExpandConfig(Section):
                                     "closure that are paired with the other visit")
     propagation_radius: float = Field(3.0, gt=0, description="propagated source: metres; a frame is paired with the "
                                       "other visit's frame the odometry puts nearest, when it is at most this far")
+    propagation_seeds: Literal["consistent", "verified"] = Field(
+        "consistent", description="propagated source: which closures seed it; consistent = those the robust pose "
+        "graph of the consistency stage (its method and noise settings) keeps, checked each epoch; verified = "
+        "every accepted closure (a wrong one then proposes its look-alike neighbours, and verify.prior_check "
+        "accepts some: fhw, README)")
     learned_distance: Literal["reranked", "l2", "both"] = Field(
         "reranked", description="learned source, where the network's shortlist is re-ranked (net.rerank_shortlist): "
         "which distance tau_i and the neighbours are taken in; reranked = the shift-aligned one, l2 = between "

@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from stages.geometry.posegraph import Noise, ate_rigid, check_closures, relative_to_first
+from stages.geometry.posegraph import ate_rigid, check_closures, noise_from, relative_to_first
 from stages.io.odometry import odometry_of, planar_scans
 from stages.learning.labels import load_labels
 
@@ -42,9 +42,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     rel = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     panorama = meta["modality"] == "panorama"
     dof = 3 if panorama or planar_scans(frames_dir) else 6
-    noise = Noise(odom_t=cfg["odom_sigma_t"], odom_r=cfg["odom_sigma_r"], closure_t=cfg["closure_sigma_t"],
-                  closure_r=cfg["closure_sigma_r"], odom_bias_r=cfg["odom_bias_r"])
-    result = check_closures(odometry, src, dst, rel, noise=noise, dof=dof, method=cfg["method"],
+    result = check_closures(odometry, src, dst, rel, noise=noise_from(cfg), dof=dof, method=cfg["method"],
                             rotation_only=np.full(len(src), panorama), probability=cfg["probability"],
                             runs=runs, weak_steps=gaps[1:])
     pq.write_table(pa.table({"src": src, "dst": dst, "consistent": result.consistent, "pcm_kept": result.pcm_kept,

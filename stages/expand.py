@@ -23,7 +23,8 @@ from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pa
 from stages.retrieval.propagate import joined, propagated_pairs
 
 VERSION = 5  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
-# 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap, no ground truth as odometry
+# 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap, no ground truth as odometry,
+# seeds checked by the robust pose graph (expand.propagation_seeds)
 SECTIONS = ("expand",)
 
 CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32()),
@@ -60,9 +61,10 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                            exclude_codes=decided, exact_max_frames=cfg["exact_max_frames"], chunk=cfg["chunk_frames"])
     src, dst, proposed = union_pairs(n, learned, free, names=(space, "training_free"))
     predicted = [None] * len(src)
+    seeds = {}
     if "odometry" in conf:  # plan: the propagated source, from the second epoch on
-        src, dst, proposed, predicted = add_propagated(cfg, conf["odometry"], inputs, sets, decisions, decided,
-                                                       (src, dst, proposed))
+        src, dst, proposed, predicted, seeds = add_propagated(cfg, conf["odometry"], conf.get("seed_check"), inputs,
+                                                              sets, decisions, decided, (src, dst, proposed))
     distance = pair_distances(descriptors, src, dst) if len(src) else np.zeros(0, np.float32)
     table = pa.table({"src": src, "dst": dst, "feature_distance": distance.astype(np.float32),
                       "proposed_by": pa.array(proposed.tolist(), pa.string()),
@@ -70,29 +72,38 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     pq.write_table(table, out / "candidates.parquet")
     np.save(out / "tau.npy", tau)
     counts = {name: int((proposed == name).sum()) for name in ("learned", "training_free", "both", "propagated")}
-    return {"candidates": table.num_rows, "proposed_by": counts, "brute_force_pairs": n * (n - 1) // 2}
+    return {"candidates": table.num_rows, "proposed_by": counts, "brute_force_pairs": n * (n - 1) // 2, **seeds}
 
 
-def add_propagated(cfg: dict, odometry_cfg: dict, inputs: dict[str, Path], sets: dict, decisions: pa.Table,
-                   decided: np.ndarray, pairs: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, inputs: dict[str, Path], sets: dict,
+                   decisions: pa.Table, decided: np.ndarray, pairs: tuple
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, dict]:
     """The pairs the closures accepted so far predict around them (stages.retrieval.propagate), less the
     decided ones, the non-negatives and the stretches already joined; those no descriptor proposed are
-    labelled "propagated". Returns the merged (src, dst, proposed_by, predicted pose: 16 numbers or None)."""
-    from stages.io.odometry import odometry_of
+    labelled "propagated". seed_check (consistency settings): only the closures the robust pose graph keeps
+    seed it. Returns the merged (src, dst, proposed_by, predicted pose: 16 numbers or None) and seed counts."""
+    from stages.geometry.posegraph import check_closures, noise_from
+    from stages.io.odometry import odometry_of, planar_scans
 
     src, dst, proposed = pairs
     n = len(sets["pos"][0]) - 1
     accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
     if accepted.num_rows == 0:
-        return src, dst, proposed, [None] * len(src)
+        return src, dst, proposed, [None] * len(src), {}
     runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
     odometry, _, gaps = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"], runs,
                                     odometry_cfg["min_fitness"])
     # a frame without a registration breaks the chain: nothing is predicted across it
     segments = runs * (n + 1) + np.cumsum(gaps)
     relative = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    a, b, _, pose = propagated_pairs(odometry, segments, accepted.column("src").to_numpy(),
-                                     accepted.column("dst").to_numpy(), relative, cfg["propagation_window"],
+    seed_src, seed_dst = accepted.column("src").to_numpy(), accepted.column("dst").to_numpy()
+    if seed_check is not None:  # a wrong closure would propose its look-alike neighbours as a consistent streak
+        kept = check_closures(odometry, seed_src, seed_dst, relative, noise=noise_from(seed_check),
+                              dof=3 if planar_scans(inputs["frames"]) else 6, method=seed_check["method"],
+                              probability=seed_check["probability"], runs=runs, weak_steps=gaps[1:]).consistent
+        seed_src, seed_dst, relative = seed_src[kept], seed_dst[kept], relative[kept]
+    seeds = {"propagation_seeds": int(len(seed_src)), "closures_not_seeding": int(accepted.num_rows - len(seed_src))}
+    a, b, _, pose = propagated_pairs(odometry, segments, seed_src, seed_dst, relative, cfg["propagation_window"],
                                      cfg["propagation_radius"])
     keep = ~np.isin(a * n + b, decided) & ~csr_contains(sets["nonneg"], a, b)
     keep &= ~joined(sets["pos"], a, b, cfg["propagation_window"])
@@ -104,4 +115,4 @@ def add_propagated(cfg: dict, odometry_cfg: dict, inputs: dict[str, Path], sets:
     labels = np.concatenate([proposed, np.full(int(new.sum()), "propagated", dtype=object)])
     predicted = np.full(len(merged), None, dtype=object)
     predicted[np.searchsorted(merged[order], a * n + b)] = list(pose.reshape(-1, 16))
-    return merged[order] // n, merged[order] % n, labels[order], predicted.tolist()
+    return merged[order] // n, merged[order] % n, labels[order], predicted.tolist(), seeds

@@ -130,6 +130,11 @@ def test_plan_propagates_from_the_second_epoch_on_and_not_for_panoramas():
     assert "odometry" not in default["expand@1"].conf and "calibration" not in default["expand@1"].deps
     assert default["expand@2"].deps["calibration"] == "calibrate" and default["expand@2"].conf["odometry"] == {
         "choice": "auto", "min_fitness": 0.5}
+    # the seeds are checked with the consistency stage's settings (expand.propagation_seeds = consistent)
+    assert default["expand@2"].conf["seed_check"]["method"] == PipelineConfig().consistency.method
+    unchecked = PipelineConfig()
+    unchecked.expand.propagation_seeds = "verified"
+    assert "seed_check" not in expands(unchecked)["expand@2"].conf
     assert all("odometry" not in node.conf for node in expands(PipelineConfig(), "panorama").values())
     off = PipelineConfig()
     off.expand.sources = ["learned", "training_free"]

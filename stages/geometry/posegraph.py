@@ -44,6 +44,12 @@ class Noise:
     odom_bias_r: float = 0.002  # radians per step of systematic heading drift PCM allows for (grows with steps^2)
 
 
+def noise_from(cfg: dict) -> Noise:
+    """Noise from the consistency config section's sigma keys."""
+    return Noise(odom_t=cfg["odom_sigma_t"], odom_r=cfg["odom_sigma_r"], closure_t=cfg["closure_sigma_t"],
+                 closure_r=cfg["closure_sigma_r"], odom_bias_r=cfg["odom_bias_r"])
+
+
 @dataclass
 class ConsistencyResult:
     consistent: np.ndarray  # (K,) bool, per closure
