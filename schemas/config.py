@@ -249,8 +249,10 @@ class VerifyConfig(Section):
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "
                                       "predicted heading")
-    prior_false_accept_rate: float = Field(0.1, gt=0, lt=1, description="prior_check: share of the null's pairs "
-                                           "whose likelihood passes (a false pair must also land on the predicted pose)")
+    prior_false_accept_rate: float = Field(0.02, gt=0, lt=1, description="prior_check: share of the null's pairs "
+                                           "whose likelihood passes (a false pair must also land on the predicted "
+                                           "pose); 0.1 covered more of csail and fhw but let wrong pairs around "
+                                           "look-alike stretches through on freiburg-campus (README)")
     lidar_submap_radius: float = Field(3.0, ge=0, description="metres of travel; 3D LiDAR, threshold_rule = null: "
                                        "the later frame of a pair is registered against the earlier frame's local "
                                        "submap, the frame and its temporal neighbours this close along the chained "
