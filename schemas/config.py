@@ -241,10 +241,11 @@ class VerifyConfig(Section):
         "against 74 / 60 / 21 % for margin, see README)")
     null_pairs: int = Field(1000, ge=20, description="threshold_rule = null: null pairs scored per sequence")
     prior_check: bool = Field(True, description="2D laser, threshold_rule = null: a pair whose relative pose the "
-                              "propagation predicts (expand.sources \"propagated\": a closure and the odometry around "
-                              "it) is also accepted when the matcher's pose agrees with the prediction (prior_translation, "
-                              "prior_rotation_deg) and its likelihood reaches the null's (1 - prior_false_accept_rate) "
-                              "quantile: the prediction, not the margin, rules out the corridor slid along its axis")
+                              "propagation predicts (expand.sources \"propagated\": a closure and the odometry "
+                              "around it) is also accepted when the matcher's pose agrees with the prediction "
+                              "(prior_translation, prior_rotation_deg) and its likelihood reaches the null's (1 - "
+                              "prior_false_accept_rate) quantile: the prediction, not the margin, rules out the "
+                              "corridor slid along its axis")
     prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "
