@@ -132,10 +132,9 @@ def roc_auc(score: np.ndarray, label: np.ndarray) -> float:
 
 def pose_errors(poses: np.ndarray, pairs: np.ndarray, transforms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Translation (m) and heading (deg) error of transforms mapping b's points into a's frame."""
-    gt = np.linalg.inv(poses[pairs[:, 0]]) @ poses[pairs[:, 1]]
-    delta = np.linalg.inv(gt) @ transforms
-    return (np.linalg.norm(delta[:, :2, 3], axis=1),
-            np.degrees(np.abs(np.arctan2(delta[:, 1, 0], delta[:, 0, 0]))))
+    from stages.geometry.se3 import planar_pose_error
+
+    return planar_pose_error(transforms, np.linalg.inv(poses[pairs[:, 0]]) @ poses[pairs[:, 1]])
 
 
 # --------------------------------------------------------------------------------------------------

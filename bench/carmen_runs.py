@@ -21,6 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 def run_figures(run: Path) -> dict:
     from stages.evaluation.metrics import edge_precision, ground_truth_neighbours, revisit_coverage
+    from stages.geometry.se3 import planar_pose_error
 
     frames = pq.read_table(run / "export" / "frames.parquet")
     positions = np.stack([frames.column(c).to_numpy(zero_copy_only=False) for c in ("gt_x", "gt_y", "gt_z")], 1)
@@ -35,9 +36,7 @@ def run_figures(run: Path) -> dict:
     poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
     poses[:, :3, 3] = positions
     rel = np.array(ver.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    delta = np.linalg.inv(np.linalg.inv(poses[pairs[:, 0]]) @ poses[pairs[:, 1]]) @ rel
-    t_err = np.linalg.norm(delta[:, :2, 3], axis=1)
-    r_err = np.degrees(np.abs(np.arctan2(delta[:, 1, 0], delta[:, 0, 0])))
+    t_err, r_err = planar_pose_error(rel, np.linalg.inv(poses[pairs[:, 0]]) @ poses[pairs[:, 1]])
     out = {"run": str(run), "frames": len(positions), "verified_edges": int(len(pairs)),
            "precision_1m": edge_precision(pairs, positions, 1.0)["precision"],
            "precision_3m": edge_precision(pairs, positions, 3.0)["precision"],

@@ -17,7 +17,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from stages.geometry.posegraph import ate_rigid, check_closures, noise_from, relative_to_first
-from stages.io.odometry import odometry_of, planar_scans
+from stages.io.odometry import equals_ground_truth, odometry_of, planar_scans
 from stages.learning.labels import load_labels
 
 VERSION = 3  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
@@ -67,7 +67,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         gt = np.load(gt_file)
         summary["ate_odometry_m"] = round(ate_rigid(odometry, gt), 4)
         summary["ate_optimized_m"] = round(ate_rigid(result.poses, gt), 4)
-        if source == "dataset" and np.allclose(relative_to_first(gt), odometry, atol=1e-6):
+        if source == "dataset" and equals_ground_truth(odometry, gt):
             summary["odometry_equals_ground_truth"] = True
             env.log.warning("consistency: the dataset's odometry is its ground-truth trajectory (a corrected "
                             "log?): the check is only as independent as that")

@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 
 from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
 from stages.geometry.paircheck2d import PlanarStore, failure_warning, null_rule, reason_counts, uses_correlative
-from stages.geometry.se3 import invert_se3
+from stages.geometry.se3 import planar_pose_error
 
 VERSION = 8  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
@@ -58,9 +58,8 @@ def accept_by_prior(ok: np.ndarray, relative: np.ndarray, predicted: np.ndarray,
     pose lies within max_translation metres and max_rotation_deg degrees of it and whose likelihood reaches
     likelihood_threshold. A false pair must both fit the scans and land where the odometry puts the place."""
     has = np.isfinite(predicted).all(axis=(1, 2))
-    delta = invert_se3(np.where(has[:, None, None], predicted, np.eye(4))) @ relative
-    near = (np.linalg.norm(delta[:, :2, 3], axis=1) <= max_translation) & (
-        np.degrees(np.abs(np.arctan2(delta[:, 1, 0], delta[:, 0, 0]))) <= max_rotation_deg)
+    metres, degrees = planar_pose_error(relative, np.where(has[:, None, None], predicted, np.eye(4)))
+    near = (metres <= max_translation) & (degrees <= max_rotation_deg)
     return np.asarray(ok, bool) & has & near & (np.asarray(likelihood, np.float64) >= likelihood_threshold)
 
 

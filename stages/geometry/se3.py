@@ -48,6 +48,13 @@ def invert_se3(T) -> np.ndarray:
     return out
 
 
+def planar_pose_error(estimate, reference) -> tuple[np.ndarray, np.ndarray]:
+    """Translation (m, in the plane) and heading (degrees) of inv(reference) @ estimate, per (..., 4, 4) pair."""
+    delta = invert_se3(reference) @ np.asarray(estimate, dtype=np.float64)
+    return (np.linalg.norm(delta[..., :2, 3], axis=-1),
+            np.degrees(np.abs(np.arctan2(delta[..., 1, 0], delta[..., 0, 0]))))
+
+
 def rotation_to_quaternion(R) -> np.ndarray:
     """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (qx, qy, qz, qw), qw >= 0.
 

@@ -24,12 +24,9 @@ def planar_scans(frames_dir: Path) -> bool:
     return float(z.max() - z.min()) < PLANAR_Z_TOLERANCE
 
 
-def equals_ground_truth(frames_dir: Path, odometry: np.ndarray) -> bool:
-    """The dataset's odometry is its ground-truth trajectory (both in the first frame's coordinates)."""
-    path = frames_dir / "poses.npy"
-    if not path.is_file():
-        return False
-    truth = relative_to_first(np.load(path))
+def equals_ground_truth(odometry: np.ndarray, truth: np.ndarray) -> bool:
+    """The odometry (in the first frame's coordinates) is the ground-truth trajectory (in any)."""
+    truth = relative_to_first(truth)
     return truth.shape == odometry.shape and bool(np.allclose(truth, odometry, atol=1e-6))
 
 
@@ -48,7 +45,8 @@ def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: n
     if choice in ("auto", "dataset") and dataset_file.is_file():
         odometry = relative_to_first(np.load(dataset_file))
         registered = calibration is not None and (calibration / "temporal_checks.parquet").is_file()
-        if not (choice == "auto" and registered and equals_ground_truth(frames_dir, odometry)):
+        truth = frames_dir / "poses.npy"
+        if not (choice == "auto" and registered and truth.is_file() and equals_ground_truth(odometry, np.load(truth))):
             return odometry, "dataset", np.zeros(n, dtype=bool)
         # auto: odometry that is the ground truth (a corrected CARMEN log) would check the closures against
         # the answer and predict propagated pairs from it; the chained registrations are what the run knows
