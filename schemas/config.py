@@ -167,7 +167,9 @@ class ExpandConfig(Section):
                                       "other visit's frame the odometry puts nearest, when it is at most this far")
     propagation_seeds: Literal["consistent", "verified"] = Field(
         "consistent", description="propagated source: which closures seed it; consistent = those the robust pose "
-        "graph of the consistency stage (its method and noise settings) keeps, checked each epoch; verified = "
+        "graph of the consistency stage (its method and noise settings) keeps, checked each epoch, with both frames "
+        "tied to a neighbour by the odometry (a frame between two failed registrations floats in that graph, so "
+        "any closure to it passes); verified = "
         "every accepted closure (a wrong one then proposes its look-alike neighbours, and verify.prior_check "
         "accepts some: fhw, README)")
     learned_distance: Literal["reranked", "l2", "both"] = Field(

@@ -20,11 +20,12 @@ import pyarrow.parquet as pq
 from stages.learning.labels import csr_contains, load_labels
 from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pair_distances, top_k_pairs,
                                         union_pairs)
-from stages.retrieval.propagate import joined, propagated_pairs
+from stages.retrieval.propagate import joined, propagated_pairs, tied_to_a_neighbour
 
-VERSION = 5  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
+VERSION = 6  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
 # 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap, no ground truth as odometry,
-# seeds checked by the robust pose graph (expand.propagation_seeds)
+# seeds checked by the robust pose graph (expand.propagation_seeds); 6: no seed touches a frame the odometry
+# does not tie to a neighbour
 SECTIONS = ("expand",)
 
 CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32()),
@@ -101,6 +102,9 @@ def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, input
         kept = check_closures(odometry, seed_src, seed_dst, relative, noise=noise_from(seed_check),
                               dof=3 if planar_scans(inputs["frames"]) else 6, method=seed_check["method"],
                               probability=seed_check["probability"], runs=runs, weak_steps=gaps[1:]).consistent
+        # csail: one wrong closure to a frame without a registration either side seeded four more onto it
+        tied = tied_to_a_neighbour(segments)
+        kept &= tied[seed_src] & tied[seed_dst]
         seed_src, seed_dst, relative = seed_src[kept], seed_dst[kept], relative[kept]
     seeds = {"propagation_seeds": int(len(seed_src)), "closures_not_seeding": int(accepted.num_rows - len(seed_src))}
     a, b, _, pose = propagated_pairs(odometry, segments, seed_src, seed_dst, relative, cfg["propagation_window"],

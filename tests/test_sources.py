@@ -107,6 +107,15 @@ def test_one_closure_predicts_the_revisit_around_it_from_both_sides():
     assert 0 < len(a3) < len(a) and d3.max() <= 2.05
 
 
+def test_a_frame_alone_in_its_odometry_segment_is_not_tied():
+    from stages.retrieval.propagate import tied_to_a_neighbour
+
+    # frames 0-1 and 3-5 are chained; frame 2 has no registration to either neighbour, frame 6 is alone in
+    # another run (segment ids need not be consecutive)
+    segments = np.array([0, 0, 1, 2, 2, 2, 9])
+    assert tied_to_a_neighbour(segments).tolist() == [True, True, False, True, True, True, False]
+
+
 def test_a_stretch_already_joined_is_not_proposed_again():
     from stages.learning.labels import pairs_to_csr
     from stages.retrieval.propagate import joined
