@@ -260,9 +260,19 @@ def check_icp(points, poses, pairs, workers: int, derived: bool = False) -> dict
                                                    "max_correspondence", "min_fitness")}}
 
 
-def _corr_prepare(points, link_min: float, radius: float, max_frames: int, params: dict | None = None) -> dict:
-    """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields."""
+def _corr_prepare(points, link_min: float, radius: float, max_frames: int, params: dict | None = None,
+                  link_handling: bool = True) -> dict:
+    """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields.
+
+    link_handling: the links as calibrate leaves them (failed ones repaired against submaps, the rest refined
+    with the step prior; paircheck2d.repair_links / apply_step_prior); False: scan-to-scan links only."""
+    from types import SimpleNamespace
+
+    import pyarrow as pa
+
+    from schemas.config import VerifyConfig
     from stages.geometry import correlative as co
+    from stages.geometry.paircheck2d import planar_schema, settle_links
     from stages.geometry.sensor_settings import derive_settings, measure_scans
     from stages.geometry.submaps import voxelise_xy
 
@@ -270,13 +280,32 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     p = co.params_from_settings(derived, **(params or {}))
     scans = [voxelise_xy(np.asarray(s, dtype=np.float64)[:, :2], derived["voxel"]) for s in points]
     queries = [co.prepare_query(s, p) for s in scans]
-    links, link_ok, link_score = np.tile(np.eye(3), (len(scans) - 1, 1, 1)), np.zeros(len(scans) - 1, bool), []
-    for k in range(len(scans) - 1):  # the temporal registrations calibrate computes: k+1 into k
-        m = co.match(queries[k + 1], co.likelihood_field(scans[k], p), p)
-        links[k], link_ok[k] = m["pose"], m["ok"] and m["likelihood"] >= link_min
-        link_score.append(m["likelihood"])
+    found = [co.match(queries[k + 1], co.likelihood_field(scans[k], p), p) for k in range(len(scans) - 1)]
+    # the temporal registrations calibrate computes (k+1 into k), as a link table
+    table = pa.table({
+        "src": pa.array(np.arange(len(found)), pa.int64()), "dst": pa.array(np.arange(1, len(found) + 1), pa.int64()),
+        "ok": [bool(m["ok"] and m["likelihood"] >= link_min) for m in found],
+        "reason": [m["reason"] or ("" if m["likelihood"] >= link_min else "weak registration") for m in found],
+        "score": pa.array([m["likelihood"] for m in found], pa.float32()),
+        "rmse": pa.array(np.full(len(found), np.nan), pa.float32()),
+        "inliers": pa.array([int(round(1000 * m["score"])) for m in found], pa.int32()),
+        "yaw": pa.array([m["yaw"] for m in found], pa.float32()),
+        "relative_pose": pa.array([co.to_4x4(m["pose"]).reshape(16).tolist() for m in found],
+                                  pa.list_(pa.float64(), 16)),
+        "likelihood": pa.array([m["likelihood"] for m in found], pa.float32()),
+        "margin": pa.array([m["likelihood"] - m.get("second_likelihood", 0.0) for m in found], pa.float32()),
+    }, schema=planar_schema())
+    if link_handling:  # as calibrate_planar
+        store = SimpleNamespace(frames=len(scans), scan=scans.__getitem__, params=p,
+                                meta={"sensor_settings": derived})
+        defaults = VerifyConfig()
+        table, _ = settle_links(store, table, defaults.link_repair, defaults.link_step_prior)
+    poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
+    link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
-            "radius": radius, "max_frames": max_frames, "fields": {}, "link_score": np.array(link_score)}
+            "radius": radius, "max_frames": max_frames, "fields": {},
+            "link_score": np.array([m["likelihood"] for m in found])}
 
 
 def _corr_field(state, i: int):
@@ -343,7 +372,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                       false_accept_rate: float | None = None, link_min: float | None = None,
                       radius: float | None = None, max_frames: int | None = None, null_pairs: int | None = None,
                       score_key: str | None = None, query: str = "submap", params: dict | None = None,
-                      symmetric: bool = False) -> dict:
+                      symmetric: bool = False, link_handling: bool = True) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
@@ -360,7 +389,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     max_frames = defaults.submap_max_frames if max_frames is None else max_frames
     params = {"window": defaults.search_window, **(params or {})}
     t0 = time.perf_counter()
-    state = _corr_prepare(points, link_min, radius, max_frames, params)
+    state = _corr_prepare(points, link_min, radius, max_frames, params, link_handling)
     state["query"] = query
     state["symmetric"] = symmetric
     for i in np.unique(pairs).tolist():  # submaps (cached per frame, as calibrate would)
@@ -466,6 +495,8 @@ def main(argv=None) -> None:
     parser.add_argument("--far", type=float, default=None, help="correlative: false_accept_rate (default verify's)")
     parser.add_argument("--score", default=None, help="correlative: likelihood | margin | both (margin "
                         "and likelihood each above its null quantile; default verify.null_score)")
+    parser.add_argument("--scan-links", action="store_true", help="correlative: submaps chained along the "
+                        "scan-to-scan links alone (no repair, no step prior), as before 2026-12-23")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
     args = parser.parse_args(argv)
     if not DATA.is_dir():
@@ -478,8 +509,8 @@ def main(argv=None) -> None:
     for log in args.logs.split(","):
         points, poses = parse_log(DATA / f"{log}-corrected.log.gz")
         for name in args.checks.split(","):
-            kwargs = ({"null": args.null, "false_accept_rate": args.far, **({"score_key": args.score} if args.score
-                                                                          else {})} if name == "correlative" else {})
+            kwargs = ({"null": args.null, "false_accept_rate": args.far, "link_handling": not args.scan_links,
+                       **({"score_key": args.score} if args.score else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag
             rows = [r for r in rows if not (r["log"] == log and r["check"] == row["check"])] + [row]

@@ -92,6 +92,25 @@ def test_stage_chains_registrations_and_rejects_false_closures(tmp_path):
     assert err(opt) < err(odo) / 3
 
 
+def test_a_closure_to_a_frame_the_odometry_does_not_tie_is_not_consistent(tmp_path):
+    rng = np.random.default_rng(0)
+    inputs, good = fake_upstream(tmp_path, loop(240), rng)
+    checks = pq.read_table(inputs["calibration"] / "temporal_checks.parquet")
+    src, dst = checks.column("src").to_numpy(), checks.column("dst").to_numpy()
+    # frame 39 loses every registration, and 40 its other one to an earlier frame: 39 floats alone
+    failed = (src == 39) | (dst == 39) | ((src == 38) & (dst == 40))
+    ok = checks.column("ok").to_numpy(zero_copy_only=False) & ~failed
+    pq.write_table(checks.set_column(checks.schema.get_field_index("ok"), "ok", pa.array(ok)),
+                   inputs["calibration"] / "temporal_checks.parquet")
+    summary = run_stage(tmp_path, inputs)
+    verdict = pq.read_table(tmp_path / "out" / "closures.parquet").to_pydict()
+    floating = [k for k, (a, b) in enumerate(zip(verdict["src"], verdict["dst"])) if 39 in (a, b)]
+    assert len(floating) == 1 and good[floating[0]]  # a true closure, but nothing can check it
+    assert not verdict["consistent"][floating[0]] and summary["unchecked_floating_frame"] == 1
+    others = [k for k in range(len(good)) if k not in floating]
+    assert [verdict["consistent"][k] for k in others] == good[others].tolist()
+
+
 def test_stage_prefers_the_dataset_odometry_and_refuses_a_missing_one(tmp_path):
     rng = np.random.default_rng(1)
     gt = loop(240)

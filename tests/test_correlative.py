@@ -15,7 +15,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from stages.geometry import correlative as co
-from stages.geometry.paircheck2d import failure_warning, null_pairs, null_threshold
+from stages.geometry.paircheck2d import (LINK_MAX_STEP_RATIO, LINK_REPAIR_MIN_MARGIN, apply_step_prior, failure_warning,
+                                         mark_weak_links, null_pairs, null_threshold, planar_schema, repair_links,
+                                         settle_links)
 from stages.geometry.sensor_settings import derive_settings, measure_scans
 from stages.geometry.submaps import build_submap, se2, se2_inv, submap_members, transform_xy, voxelise_xy
 
@@ -169,6 +171,106 @@ def test_a_corridor_fits_at_other_poses_a_cluttered_place_at_one(world):
     assert place["ok"] and slid["ok"] and slid["likelihood"] > 0.8
     place_margin, corridor_margin = (r["likelihood"] - r["second_likelihood"] for r in (place, slid))
     assert corridor_margin < 0.05 and place_margin > corridor_margin + 0.1, (place_margin, corridor_margin)
+
+
+def _links_table(rel: np.ndarray, ok: np.ndarray, margin: np.ndarray | None = None) -> pa.Table:
+    """A consecutive-scan link table (planar_schema) with the given SE(2) poses and ok flags."""
+    n = len(rel)
+    lifted = np.tile(np.eye(4), (n, 1, 1))
+    lifted[:, :2, :2], lifted[:, :2, 3] = rel[:, :2, :2], rel[:, :2, 2]
+    columns = {"src": np.arange(n), "dst": np.arange(1, n + 1), "ok": ok, "reason": ["" if o else "weak" for o in ok],
+               "score": np.where(ok, 0.8, 0.3), "inliers": np.zeros(n, int), "rmse": np.full(n, np.nan),
+               "yaw": np.arctan2(rel[:, 1, 0], rel[:, 0, 0]), "relative_pose": list(lifted.reshape(n, 16)),
+               "likelihood": np.where(ok, 0.8, 0.3), "margin": np.zeros(n) if margin is None else margin}
+    schema = planar_schema()
+    return pa.table({name: pa.array(columns[name], schema.field(name).type) for name in schema.names}, schema=schema)
+
+
+def _planar_store(ranges: list) -> SimpleNamespace:
+    """What the link functions read of a PlanarStore: the frame count, each scan's points, the matcher."""
+    return SimpleNamespace(frames=len(ranges), scan=lambda i: scan_points(ranges[i])[:, :2], params=_params(ranges),
+                           meta={"sensor_settings": {"voxel": 0.1}})
+
+
+def test_weak_and_ambiguous_links_fail():
+    table = _links_table(np.stack([np.eye(3)] * 4), np.ones(4, bool), np.array([0.3, 0.05, 0.2, 0.05]))
+    table = table.set_column(table.schema.get_field_index("score"), "score",
+                             pa.array([0.40, 0.55, 0.55, 0.70], pa.float32()))
+    marked = mark_weak_links(table)
+    assert marked.column("ok").to_pylist() == [False, False, True, True]  # weak; fits little, at two poses alike
+    reasons = marked.column("reason").to_pylist()
+    assert reasons[0].startswith("weak registration (score 0.40") and "ambiguous" in reasons[1]
+
+
+def test_a_failed_link_is_repaired_against_a_submap(world):
+    _, poses, scans = world
+    scans = scans[:24]
+    store = _planar_store(scans)
+    truth = np.stack([se2_inv(se2(*poses[k])) @ se2(*poses[k + 1]) for k in range(len(scans) - 1)])
+    ok = np.ones(len(truth), bool)
+    ok[10] = False  # failed: the identity in its place
+    rel = truth.copy()
+    rel[10] = np.eye(3)
+    repaired, count = repair_links(store, _links_table(rel, ok))
+    assert count == 1 and repaired.column("ok").to_pylist() == [True] * len(truth)
+    row = repaired.slice(10, 1).to_pylist()[0]
+    assert row["reason"].startswith("repaired against a submap") and row["margin"] >= LINK_REPAIR_MIN_MARGIN
+    pose = np.asarray(row["relative_pose"]).reshape(4, 4)
+    assert np.hypot(*(pose[:2, 3] - truth[10][:2, 2])) < 0.1
+    assert abs(math.remainder(row["yaw"] - math.atan2(truth[10][1, 0], truth[10][0, 0]), 2 * math.pi)) < math.radians(2)
+    before = _links_table(rel, ok)
+    for name in ("ok", "reason", "score", "relative_pose"):  # the links that held are untouched
+        assert repaired.column(name).to_pylist()[:10] == before.column(name).to_pylist()[:10]
+    # with every link failed there is no submap to register against: nothing changes
+    none_ok = np.zeros(len(truth), bool)
+    unchanged, count = repair_links(store, _links_table(rel, none_ok))
+    assert count == 0 and not any(unchanged.column("ok").to_pylist())
+
+
+def test_a_link_too_long_for_the_robot_fails_and_is_repaired(world):
+    _, poses, scans = world
+    scans = scans[:30]
+    store = _planar_store(scans)
+    truth = np.stack([se2_inv(se2(*poses[k])) @ se2(*poses[k + 1]) for k in range(len(scans) - 1)])
+    rel = truth.copy()
+    rel[12] = se2(4.0, 0.5, 0.0)  # a corridor slid by 3 m: fits, and even looks confident
+    settled, summary = settle_links(store, _links_table(rel, np.ones(len(rel), bool), np.full(len(rel), 0.3)),
+                                    repair=True, step_prior=1.0)
+    typical = np.median(np.hypot(truth[:, 0, 2], truth[:, 1, 2]))
+    assert summary["link_max_step"] == pytest.approx(LINK_MAX_STEP_RATIO * typical, rel=0.05)
+    row = settled.slice(12, 1).to_pylist()[0]
+    assert row["ok"] and row["reason"].startswith("repaired against a submap")
+    assert np.hypot(*(np.asarray(row["relative_pose"]).reshape(4, 4)[:2, 3] - truth[12][:2, 2])) < 0.1
+    unrepaired, _ = settle_links(store, _links_table(rel, np.ones(len(rel), bool), np.full(len(rel), 0.3)),
+                                 repair=False, step_prior=0.0)
+    row = unrepaired.slice(12, 1).to_pylist()[0]
+    assert not row["ok"] and row["reason"].startswith("implausible step")
+    assert sum(unrepaired.column("ok").to_pylist()) == len(rel) - 1
+
+
+def test_the_step_prior_decides_along_a_corridor_and_nowhere_else(world):
+    corridor = np.array([(-60.0, -1.5, 60.0, -1.5), (-60.0, 1.5, 60.0, 1.5)])  # no end within range
+    # noiseless and within 8 m (sparser far points take their normals from both walls): the walls fix y and yaw only
+    ranges = [ray_cast(float(x), 0.0, 0.0, corridor, max_range=8.0) for x in range(26)]
+    store = _planar_store(ranges)
+    rel = np.stack([se2(1.0, 0.0, 0.0)] * 25)
+    rel[20:] = np.eye(3)  # what the search finds in a corridor: no motion fits as well as the true step
+    margin = np.where(np.arange(25) < 20, 0.3, 0.01)  # the first 20 are confident: the typical step is 1 m
+    refined, summary = apply_step_prior(store, _links_table(rel, np.ones(25, bool), margin), weight=1.0)
+    poses = np.array(refined.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
+    np.testing.assert_allclose(poses[20:, 0, 3], 1.0, atol=0.05)
+    np.testing.assert_allclose(poses[20:, 1, 3], 0.0, atol=0.05)
+    assert summary["link_step_prior"] == pytest.approx([1.0, 0.0]) and summary["links_moved_by_step_prior"] == 5
+    off, _ = apply_step_prior(store, _links_table(rel, np.ones(25, bool), margin), weight=0.0)
+    assert off.column("relative_pose").to_pylist() == _links_table(rel, np.ones(25, bool)).column("relative_pose").to_pylist()
+    # where the walls fix the pose the prior moves nothing: the building's true links stay where they are
+    _, poses_w, scans = world
+    scans = scans[:25]
+    building_store = _planar_store(scans)
+    truth = np.stack([se2_inv(se2(*poses_w[k])) @ se2(*poses_w[k + 1]) for k in range(24)])
+    kept, _ = apply_step_prior(building_store, _links_table(truth, np.ones(24, bool), np.full(24, 0.3)), weight=1.0)
+    kept_poses = np.array(kept.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
+    assert np.hypot(kept_poses[:, 0, 3] - truth[:, 0, 2], kept_poses[:, 1, 3] - truth[:, 1, 2]).max() < 0.05
 
 
 def test_too_few_points_is_a_reason_not_a_crash(world):

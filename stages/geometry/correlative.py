@@ -196,10 +196,17 @@ def _se2(x: float, y: float, yaw: float) -> np.ndarray:
 
 
 def icp_point_to_line(src: np.ndarray, fld: Field, pose: np.ndarray, max_distance: float,
-                      iterations: int) -> np.ndarray:
+                      iterations: int, prior_translation: np.ndarray | None = None,
+                      prior_weight: float = 0.0) -> np.ndarray:
     """Refine pose (3x3) mapping src into the field's map: point-to-line Gauss-Newton, nearest neighbours
-    within max_distance (halved down to the last third of the iterations)."""
+    within max_distance (halved down to the last third of the iterations).
+
+    prior_translation (2,) with prior_weight > 0 adds prior_weight * |t - prior_translation|^2 to the
+    residuals: along a corridor the lines constrain nothing, so the prior decides there, while where the
+    scene constrains the pose hundreds of points outweigh it (the degenerate directions of Zhang et al.,
+    ICRA 2016; the translation cost of Cartographer's real-time correlative matcher)."""
     pose = pose.copy()
+    prior = np.diag([0.0, prior_weight, prior_weight]) if prior_translation is not None else None
     for it in range(iterations):
         distance = max_distance * (2.0 if it < iterations // 3 else 1.0)
         q = src @ pose[:2, :2].T + pose[:2, 2]
@@ -212,7 +219,10 @@ def icp_point_to_line(src: np.ndarray, fld: Field, pose: np.ndarray, max_distanc
         jac = np.stack([nrm[:, 1] * q[:, 0] - nrm[:, 0] * q[:, 1], nrm[:, 0], nrm[:, 1]], axis=1)
         w = 1.0 / np.maximum(1.0, np.abs(r) / (0.5 * max_distance))  # Huber-like
         a = jac.T @ (jac * w[:, None]) + 1e-9 * np.eye(3)
-        dtheta, dx, dy = np.linalg.solve(a, -(jac.T @ (w * r)))
+        b = -(jac.T @ (w * r))
+        if prior is not None:  # the update moves t to R(dtheta) t + (dx, dy): to first order, pull (dx, dy)
+            a, b = a + prior, b + prior @ np.r_[0.0, np.asarray(prior_translation) - pose[:2, 2]]
+        dtheta, dx, dy = np.linalg.solve(a, b)
         pose = _se2(dx, dy, dtheta) @ pose
         if abs(dtheta) < 1e-5 and math.hypot(dx, dy) < 1e-4:
             break

@@ -21,14 +21,39 @@ import numpy as np
 import pyarrow as pa
 
 from stages.geometry import correlative as co
-from stages.geometry.submaps import build_submap, chain_links
+from stages.geometry.submaps import build_submap, chain_links, se2_inv
 
 # A consecutive-scan registration scoring lower ends the submap chain there (CARMEN fhw / freiburg-campus:
 # 2 % of the links score below 0.52 / 0.35, the ones > 0.3 m off the corrected poses mostly below 0.4).
 LINK_MIN_SCORE = 0.45
+# ... and so does one that fits little and hardly better than at another pose: a symmetric corridor turned by
+# 180 degrees. On the four CARMEN logs 10 held links were turned more than 30 degrees, all scoring below 0.72
+# with margins below 0.14; of the 23 links below 0.6 and 0.1, 6 were such turns, 10 more were over 0.3 m or 3
+# degrees off, 7 were right (and most of those are repaired against a submap).
+LINK_AMBIGUOUS_SCORE = 0.6
+LINK_AMBIGUOUS_MARGIN = 0.1
+# A failed link is tried again scan against submap (repair_links): the submaps hold the neighbours up to
+# LINK_REPAIR_MAX_FRAMES frames / LINK_REPAIR_RADIUS metres of travel on the far side, placed by the links
+# that held; the repair must score LINK_MIN_SCORE and beat every other pose of its search by
+# LINK_REPAIR_MIN_MARGIN (CARMEN, README "Failed links repaired, a step prior for corridors": at 0.10 and 0.15
+# links turned 134-180 degrees got through on aces and fhw, and one such link on fhw put 14 wrong closures
+# in agreement with the odometry).
+# Links held by LINK_REPAIR_MIN_MARGIN or more say what step the robot takes between frames (their median
+# translation); with fewer than LINK_STEP_MIN_CONFIDENT of them no step prior is applied.
+LINK_STEP_MIN_CONFIDENT = 20
+LINK_STEP_ICP_ITERATIONS = 20
+LINK_STEP_CHUNK = 400  # links per executor task
+# A link longer than LINK_MAX_STEP_RATIO typical steps fails: no frame of the four CARMEN logs is more than
+# 1.7 typical steps from the previous one, but held links of freiburg-campus jumped 2.3-2.6 m and a repair
+# 4.1 m (its typical step is 1.06 m).
+LINK_MAX_STEP_RATIO = 2.0
+LINK_REPAIR_RADIUS = 5.0
+LINK_REPAIR_MAX_FRAMES = 6
+LINK_REPAIR_MIN_MARGIN = 0.2
 REASON_SETTINGS = {  # what a user can change when many frames fail for this reason
     "too few points": "ingest.planar_voxel (smaller) or verify.min_points",
     "weak registration": "verify.search_window (consecutive scans farther apart than the window?)",
+    "implausible step": "ingest.min_spacing (frames unevenly spaced in travel?)",
     "did not converge": "verify.icp_iterations",
     "submaps share scans": "verify.submap_max_frames (smaller), or leave near-in-time pairs to the temporal labels",
     "no correspondences within max_correspondence": "verify.max_correspondence or ingest.verify_voxel",
@@ -199,15 +224,162 @@ def null_threshold(scores: np.ndarray, false_accept_rate: float) -> float:
 
 
 def mark_weak_links(table: pa.Table) -> pa.Table:
-    """Consecutive-scan registrations scoring below LINK_MIN_SCORE become failures (ok False, a reason)."""
+    """Consecutive-scan registrations scoring below LINK_MIN_SCORE, or below LINK_AMBIGUOUS_SCORE with a
+    margin below LINK_AMBIGUOUS_MARGIN, become failures (ok False, a reason)."""
     ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     score = table.column("score").to_numpy(zero_copy_only=False)
+    margin = table.column("margin").to_numpy(zero_copy_only=False)
     weak = ok & (score < LINK_MIN_SCORE)
+    ambiguous = ok & ~weak & (score < LINK_AMBIGUOUS_SCORE) & (margin < LINK_AMBIGUOUS_MARGIN)
     reasons = table.column("reason").to_pylist()
-    reasons = [f"weak registration (score {s:.2f} < {LINK_MIN_SCORE})" if w else r
-               for r, s, w in zip(reasons, score.tolist(), weak.tolist())]
+    reasons = [f"weak registration (score {s:.2f} < {LINK_MIN_SCORE})" if w else
+               f"weak registration (score {s:.2f}, margin {m:.2f} < {LINK_AMBIGUOUS_MARGIN}: ambiguous)" if a else r
+               for r, s, m, w, a in zip(reasons, score.tolist(), margin.tolist(), weak.tolist(), ambiguous.tolist())]
+    weak |= ambiguous
     table = table.set_column(table.schema.get_field_index("ok"), "ok", pa.array(ok & ~weak))
     return table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
+
+
+def repair_links(store: PlanarStore, links: pa.Table, max_step: float = float("inf")) -> tuple[pa.Table, int]:
+    """Failed consecutive-scan links registered again with more of the scene: scan k+1 against the submap of
+    scan k and the frames before it, and scan k against the submap of k+1 and the frames after it (each built
+    from the links that held on its side). A 180-degree scan shares too little with the next one after a
+    sharp turn or in a doorway; the frames swept before it hold what the next scan sees. The better of the
+    two by margin replaces the failure when it passes (LINK_MIN_SCORE, LINK_REPAIR_MIN_MARGIN); its reason
+    says it was repaired; a repair longer than max_step metres is not kept. Returns (links, how many were
+    repaired)."""
+    n = store.frames
+    src = links.column("src").to_numpy()
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    chain, chain_ok = chain_links(n, src, poses, ok, planar=True)
+    failed = np.flatnonzero(~ok)
+    if len(failed) == 0:
+        return links, 0
+    scans = {i: store.scan(i) for i in range(n)}
+    voxel = store.meta["sensor_settings"]["voxel"]
+    p = store.params
+    rows = {name: links.column(name).to_pylist() for name in links.schema.names}
+    repaired = 0
+    for row in failed.tolist():
+        k = int(src[row])
+        before, after = chain_ok.copy(), chain_ok.copy()
+        before[k:], after[:k + 1] = False, False  # each submap only from the links on its own side
+        tries = []
+        for anchor, query, side, invert in ((k, k + 1, before, False), (k + 1, k, after, True)):
+            pts, members = build_submap(anchor, scans, chain, side, radius=LINK_REPAIR_RADIUS,
+                                        max_frames=LINK_REPAIR_MAX_FRAMES, voxel=voxel)
+            if len(members) < 2:  # the scan alone: the scan-to-scan check already failed
+                continue
+            res = co.match(co.prepare_query(scans[query], p), co.likelihood_field(pts, p), p)
+            if res["ok"]:
+                pose = se2_inv(res["pose"]) if invert else res["pose"]  # the link maps scan k+1 into scan k
+                tries.append((res["likelihood"] - res.get("second_likelihood", 0.0), res, pose))
+        tries = [t for t in tries if t[1]["likelihood"] >= LINK_MIN_SCORE and t[0] >= LINK_REPAIR_MIN_MARGIN
+                 and np.hypot(*t[2][:2, 2]) <= max_step]
+        if not tries:
+            continue
+        margin, res, pose = max(tries, key=lambda t: t[0])
+        rows["ok"][row] = True
+        rows["reason"][row] = f"repaired against a submap (margin {margin:.2f})"
+        rows["score"][row] = rows["likelihood"][row] = float(res["likelihood"])
+        rows["margin"][row] = float(margin)
+        rows["inliers"][row] = int(round(1000 * res["score"]))
+        rows["yaw"][row] = float(np.arctan2(pose[1, 0], pose[0, 0]))
+        rows["relative_pose"][row] = co.to_4x4(pose).reshape(16).tolist()
+        repaired += 1
+    return pa.table(rows, schema=links.schema), repaired
+
+
+def typical_step(links: pa.Table) -> np.ndarray | None:
+    """(2,) the median translation of the links that beat every other pose by LINK_REPAIR_MIN_MARGIN, in the
+    earlier scan's frame (about 1 m straight ahead on the CARMEN logs), or None with fewer than
+    LINK_STEP_MIN_CONFIDENT of them. One step for the whole sequence: the median of the 6 confident links
+    nearest in time, which follows the robot's speed, left more links off on aces unthinned (18 against 7 of
+    439 off by 0.3 m or 3 degrees; 31 without a prior; csail 14 either way)."""
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    confident = ok & (links.column("margin").to_numpy(zero_copy_only=False) >= LINK_REPAIR_MIN_MARGIN)
+    if confident.sum() < LINK_STEP_MIN_CONFIDENT:
+        return None
+    poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    return np.median(poses[confident][:, :2, 3], axis=0)
+
+
+def refine_links_chunk(task: dict) -> list[list[float]]:
+    """Executor task: each link (k, 4x4 pose) refined by ICP of scan k+1 against scan k with the step prior;
+    the refined 4x4 poses, flattened."""
+    p = co.MatchParams(**task["match"])
+    out = []
+    for k, pose in zip(task["src"], task["poses"]):
+        fld = co.likelihood_field(task["scans"][k], p)
+        planar = np.asarray(pose, dtype=np.float64).reshape(4, 4)[[0, 1, 3]][:, [0, 1, 3]]
+        refined = co.icp_point_to_line(co._subsample(task["scans"][k + 1], 256), fld, planar, p.inlier_distance,
+                                       LINK_STEP_ICP_ITERATIONS, np.asarray(task["step"]), task["weight"])
+        out.append(co.to_4x4(refined).reshape(16).tolist())
+    return out
+
+
+def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executor=None) -> tuple[pa.Table, dict]:
+    """Every link that holds, refined again by ICP with a prior toward the sequence's typical step.
+
+    In a corridor whose ends lie out of range two consecutive scans fit at every shift along it, and the
+    search ended near no motion at all: on aces 40 of the 313 links were more than 0.3 m or 3 degrees off the
+    corrected poses, most of them about 1 m short along a corridor. Returns (links, summary)."""
+    step = typical_step(links) if weight > 0 else None
+    if step is None:
+        return links, {"link_step_prior": None}
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    src = links.column("src").to_numpy()
+    poses = links.column("relative_pose").to_pylist()
+    rows = np.flatnonzero(ok)
+    tasks = []
+    for lo in range(0, len(rows), LINK_STEP_CHUNK):
+        chunk = rows[lo:lo + LINK_STEP_CHUNK]
+        ks = [int(src[r]) for r in chunk]
+        tasks.append({"src": ks, "poses": [poses[r] for r in chunk], "step": step.tolist(), "weight": float(weight),
+                      "scans": {j: store.scan(j) for k in ks for j in (k, k + 1)}, "match": store.params.__dict__})
+    refined = executor.map(refine_links_chunk, tasks) if executor is not None else map(refine_links_chunk, tasks)
+    moved = []
+    for r, pose in zip(rows.tolist(), (pose for chunk in refined for pose in chunk)):
+        moved.append(float(np.hypot(*(np.asarray(pose).reshape(4, 4)[:2, 3] -
+                                       np.asarray(poses[r]).reshape(4, 4)[:2, 3]))))
+        poses[r] = pose
+    yaw = [float(np.arctan2(q[4], q[0])) for q in poses]  # row-major 4x4: q[4] = R[1, 0], q[0] = R[0, 0]
+    links = links.set_column(links.schema.get_field_index("relative_pose"), "relative_pose",
+                             pa.array(poses, links.schema.field("relative_pose").type))
+    links = links.set_column(links.schema.get_field_index("yaw"), "yaw", pa.array(yaw, links.schema.field("yaw").type))
+    moved = np.asarray(moved)
+    return links, {"link_step_prior": [round(float(v), 3) for v in step],
+                   "links_moved_by_step_prior": int((moved > 0.1).sum()) if len(moved) else 0}
+
+
+def mark_long_links(links: pa.Table, max_step: float) -> pa.Table:
+    """Links that hold but move farther than max_step metres become failures (ok False, a reason)."""
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    length = np.hypot(poses[:, 0, 3], poses[:, 1, 3]) if len(poses) else np.zeros(0)
+    long = ok & (length > max_step)
+    reasons = [f"implausible step ({d:.2f} m > {max_step:.2f} m)" if w else r
+               for r, d, w in zip(links.column("reason").to_pylist(), length.tolist(), long.tolist())]
+    links = links.set_column(links.schema.get_field_index("ok"), "ok", pa.array(ok & ~long))
+    return links.set_column(links.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
+
+
+def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: float, executor=None
+                 ) -> tuple[pa.Table, dict]:
+    """The consecutive-scan links as the submaps and the odometry use them: weak and ambiguous ones fail
+    (mark_weak_links), so do those longer than LINK_MAX_STEP_RATIO typical steps (mark_long_links), the
+    failures are tried again against submaps (repair_links, when repair), and every link that holds is
+    refined with the step prior (apply_step_prior, weight step_prior). Returns (links, summary)."""
+    links = mark_weak_links(links)
+    step = typical_step(links)
+    max_step = float("inf") if step is None else LINK_MAX_STEP_RATIO * float(np.hypot(*step))
+    if np.isfinite(max_step):
+        links = mark_long_links(links, max_step)
+    links, repaired = repair_links(store, links, max_step) if repair else (links, 0)
+    links, summary = apply_step_prior(store, links, step_prior, executor)
+    return links, {"links_repaired": repaired, "link_max_step": round(max_step, 3) if np.isfinite(max_step) else None,
+                   **summary}
 
 
 def write_submaps(store: PlanarStore, links: pa.Table, radius: float, max_frames: int, out: Path) -> dict:
@@ -267,7 +439,8 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     k = k[runs[k] == runs[k + 1]]
     links = run_sharded(store.using("scan"), pairs_array(k, k + 1), verify_cfg, out / "shards_links", executor,
                         progress, "consecutive scans")
-    links = mark_weak_links(links)
+    links, link_summary = settle_links(store, links, bool(verify_cfg["link_repair"]),
+                                       float(verify_cfg["link_step_prior"]), executor)
     pq.write_table(links, out / "temporal_checks.parquet")
     summary = write_submaps(store, links, float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]),
                             out)
@@ -298,7 +471,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
                    null_threshold_likelihood=round(thresholds["likelihood"], 4),
                    null_threshold_margin=round(thresholds["margin"], 4),
                    null_quantiles_likelihood=quantiles["likelihood"], null_quantiles_margin=quantiles["margin"],
-                   frames_unlinked=int((~linked).sum()), link_failures=reason_counts(links),
+                   frames_unlinked=int((~linked).sum()), link_failures=reason_counts(links), **link_summary,
                    sensor_settings=store.meta["sensor_settings"])
     return {"links": links, "threshold": threshold, "thresholds": thresholds, "null_scores": scores, "summary": summary,
             "failed_frames": int((~linked).sum()), "frames": n}
