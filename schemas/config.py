@@ -277,12 +277,12 @@ class VerifyConfig(Section):
     link_repair: bool = Field(True, description="2D laser: a consecutive-scan link that fails is registered "
                               "again, each scan against the other's submap of the frames on its side (a sharp turn "
                               "or a doorway leaves two 180-degree scans too little in common); kept when it beats "
-                              "every other pose of its search by a clear margin (README: failed links tried again)")
+                              "every other pose of its search by a clear margin (README: links that hold where the scans do not)")
     link_step_prior: float = Field(1.0, ge=0, description="2D laser: every consecutive-scan link that holds is "
                                    "refined by ICP with a prior toward the sequence's typical step (the median of "
                                    "its confident links), of this weight: a 1 m deviation costs as much as one of "
                                    "256 scan points 1 m off its wall; decides along corridors, where the walls "
-                                   "say nothing; 0 = off (README: a step prior for the links)")
+                                   "say nothing; 0 = off (README: links that hold where the scans do not)")
 
 
 class BaselineConfig(Section):

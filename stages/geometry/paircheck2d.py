@@ -29,27 +29,27 @@ LINK_MIN_SCORE = 0.45
 # ... and so does one that fits little and hardly better than at another pose: a symmetric corridor turned by
 # 180 degrees. On the four CARMEN logs 10 held links were turned more than 30 degrees, all scoring below 0.72
 # with margins below 0.14; of the 23 links below 0.6 and 0.1, 6 were such turns, 10 more were over 0.3 m or 3
-# degrees off, 7 were right (and most of those are repaired against a submap).
+# degrees off and 7 were right.
 LINK_AMBIGUOUS_SCORE = 0.6
 LINK_AMBIGUOUS_MARGIN = 0.1
 # A failed link is tried again scan against submap (repair_links): the submaps hold the neighbours up to
 # LINK_REPAIR_MAX_FRAMES frames / LINK_REPAIR_RADIUS metres of travel on the far side, placed by the links
 # that held; the repair must score LINK_MIN_SCORE and beat every other pose of its search by
-# LINK_REPAIR_MIN_MARGIN (CARMEN, README "Failed links repaired, a step prior for corridors": at 0.10 and 0.15
-# links turned 134-180 degrees got through on aces and fhw, and one such link on fhw put 14 wrong closures
-# in agreement with the odometry).
+# LINK_REPAIR_MIN_MARGIN (CARMEN, README "Links that hold where the scans do not": at 0.10 and 0.15 links
+# turned 134-180 degrees got through on aces and fhw, and one such link on fhw put about 15 wrong closures in
+# agreement with the odometry).
+LINK_REPAIR_RADIUS = 5.0
+LINK_REPAIR_MAX_FRAMES = 6
+LINK_REPAIR_MIN_MARGIN = 0.2
 # Links held by LINK_REPAIR_MIN_MARGIN or more say what step the robot takes between frames (their median
 # translation); with fewer than LINK_STEP_MIN_CONFIDENT of them no step prior is applied.
 LINK_STEP_MIN_CONFIDENT = 20
 LINK_STEP_ICP_ITERATIONS = 20
 LINK_STEP_CHUNK = 400  # links per executor task
 # A link longer than LINK_MAX_STEP_RATIO typical steps fails: no frame of the four CARMEN logs is more than
-# 1.7 typical steps from the previous one, but held links of freiburg-campus jumped 2.3-2.6 m and a repair
+# 1.7 typical steps from the previous one, but held links of freiburg-campus jumped 2.25-2.62 m and a repair
 # 4.1 m (its typical step is 1.06 m).
 LINK_MAX_STEP_RATIO = 2.0
-LINK_REPAIR_RADIUS = 5.0
-LINK_REPAIR_MAX_FRAMES = 6
-LINK_REPAIR_MIN_MARGIN = 0.2
 REASON_SETTINGS = {  # what a user can change when many frames fail for this reason
     "too few points": "ingest.planar_voxel (smaller) or verify.min_points",
     "weak registration": "verify.search_window (consecutive scans farther apart than the window?)",
