@@ -264,8 +264,9 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
                   link_handling: bool = True) -> dict:
     """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields.
 
-    link_handling: the links as calibrate leaves them (failed ones repaired against submaps, the rest refined
-    with the step prior; paircheck2d.repair_links / apply_step_prior); False: scan-to-scan links only."""
+    link_handling: the links as calibrate leaves them (paircheck2d.settle_links: weak, ambiguous and over-long
+    links fail, failed ones are repaired against submaps, the rest refined with the step prior); False: the
+    scan-to-scan links, failed below link_min only."""
     from types import SimpleNamespace
 
     import pyarrow as pa
