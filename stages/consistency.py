@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 from stages.geometry.posegraph import ate_rigid, check_closures, noise_from, relative_to_first
 from stages.io.odometry import equals_ground_truth, odometry_of, planar_scans
 from stages.learning.labels import load_labels
-from stages.retrieval.propagate import tied_to_a_neighbour
+from stages.retrieval.propagate import odometry_segments, tied_to_a_neighbour
 
 VERSION = 4  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
 # 3: auto skips a dataset odometry that equals the ground truth; 4: closures to a frame alone in its odometry
@@ -49,8 +49,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                             runs=runs, weak_steps=gaps[1:])
     # a frame alone between two failed registrations floats in the graph: a closure to it agrees with any
     # motion, so the check says nothing about it (csail: 2 of the 4 such closures it kept were 19 m off)
-    n = len(runs)
-    checkable = tied_to_a_neighbour(runs * (n + 1) + np.cumsum(gaps))
+    checkable = tied_to_a_neighbour(odometry_segments(runs, gaps))
     unchecked = ~(checkable[src] & checkable[dst]) if len(src) else np.zeros(0, dtype=bool)
     result.consistent &= ~unchecked
     pq.write_table(pa.table({"src": src, "dst": dst, "consistent": result.consistent, "pcm_kept": result.pcm_kept,

@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from stages.learning.labels import csr_contains, load_labels
 from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pair_distances, top_k_pairs,
                                         union_pairs)
-from stages.retrieval.propagate import joined, propagated_pairs, tied_to_a_neighbour
+from stages.retrieval.propagate import joined, odometry_segments, propagated_pairs, tied_to_a_neighbour
 
 VERSION = 6  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
 # 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap, no ground truth as odometry,
@@ -95,7 +95,7 @@ def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, input
     odometry, _, gaps = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"], runs,
                                     odometry_cfg["min_fitness"])
     # a frame without a registration breaks the chain: nothing is predicted across it
-    segments = runs * (n + 1) + np.cumsum(gaps)
+    segments = odometry_segments(runs, gaps)
     relative = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     seed_src, seed_dst = accepted.column("src").to_numpy(), accepted.column("dst").to_numpy()
     if seed_check is not None:  # a wrong closure would propose its look-alike neighbours as a consistent streak

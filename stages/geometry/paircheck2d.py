@@ -235,8 +235,13 @@ def mark_weak_links(table: pa.Table) -> pa.Table:
     reasons = [f"weak registration (score {s:.2f} < {LINK_MIN_SCORE})" if w else
                f"weak registration (score {s:.2f}, margin {m:.2f} < {LINK_AMBIGUOUS_MARGIN}: ambiguous)" if a else r
                for r, s, m, w, a in zip(reasons, score.tolist(), margin.tolist(), weak.tolist(), ambiguous.tolist())]
-    weak |= ambiguous
-    table = table.set_column(table.schema.get_field_index("ok"), "ok", pa.array(ok & ~weak))
+    return _fail_links(table, weak | ambiguous, reasons)
+
+
+def _fail_links(table: pa.Table, failed: np.ndarray, reasons: list[str]) -> pa.Table:
+    """The link table with ok False where failed, and the reasons column replaced."""
+    ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~failed
+    table = table.set_column(table.schema.get_field_index("ok"), "ok", pa.array(ok))
     return table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
 
 
@@ -361,8 +366,7 @@ def mark_long_links(links: pa.Table, max_step: float) -> pa.Table:
     long = ok & (length > max_step)
     reasons = [f"implausible step ({d:.2f} m > {max_step:.2f} m)" if w else r
                for r, d, w in zip(links.column("reason").to_pylist(), length.tolist(), long.tolist())]
-    links = links.set_column(links.schema.get_field_index("ok"), "ok", pa.array(ok & ~long))
-    return links.set_column(links.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
+    return _fail_links(links, long, reasons)
 
 
 def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: float, executor=None
