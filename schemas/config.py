@@ -241,7 +241,12 @@ class VerifyConfig(Section):
         "pose; likelihood = the mean likelihood; both = each against its own quantile (more precise, fewer edges: "
         "on the CARMEN full runs 99.6-100 % correct but coverage 68 / 53 / 3 % on fhw / freiburg-campus / csail "
         "against 74 / 60 / 21 % for margin, see README)")
-    null_pairs: int = Field(1000, ge=20, description="threshold_rule = null: null pairs scored per sequence")
+    null_pairs: int = Field(1000, ge=20, description="threshold_rule = null, 3D LiDAR: null pairs scored per "
+                            "sequence (each is an ICP check; 2D laser uses planar_null_pairs)")
+    planar_null_pairs: int = Field(3000, ge=20, description="threshold_rule = null, 2D laser: mirror-null pairs "
+                                   "scored per sequence; the threshold is their empirical (1 - false_accept_rate) "
+                                   "quantile, which rests on the 2 highest of 1,000 pairs (fhw 0.243 or 0.194 "
+                                   "between samples) and on 6 of 3,000 (README)")
     prior_check: bool = Field(True, description="2D laser, threshold_rule = null: a pair whose relative pose the "
                               "propagation predicts (expand.sources \"propagated\": a closure and the odometry "
                               "around it) is also accepted when the matcher's pose agrees with the prediction "

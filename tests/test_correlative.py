@@ -324,7 +324,7 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     spec = open_dataset(log)
     conf = PipelineConfig().model_dump()
     conf["ingest"]["min_spacing"] = 0.0
-    conf["verify"]["null_pairs"] = 100
+    conf["verify"]["planar_null_pairs"] = 100
     conf["verify"]["false_accept_rate"] = 0.01
     frames, cal, ver = tmp_path / "frames", tmp_path / "cal", tmp_path / "ver"
     for d in (frames, cal, ver):
@@ -424,7 +424,7 @@ def test_null_score_both_in_the_stages(world, tmp_path):
     spec = open_dataset(log)
     conf = PipelineConfig().model_dump()
     conf["ingest"]["min_spacing"] = 0.0
-    conf["verify"].update(null_pairs=100, false_accept_rate=0.01, null_score="both")
+    conf["verify"].update(planar_null_pairs=100, false_accept_rate=0.01, null_score="both")
     frames, cal, ver = tmp_path / "frames", tmp_path / "cal", tmp_path / "ver"
     for d in (frames, cal, ver):
         d.mkdir()

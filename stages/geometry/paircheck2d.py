@@ -450,7 +450,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
                             out)
     kind = verify_cfg["null"]
     submaps = PlanarStore(frames_dir, verify_cfg, out).using("submap", mirror=kind == "mirror")
-    pairs = null_pairs(runs, NULL_NEAR_WINDOW, int(verify_cfg["null_pairs"]), NULL_SEED, kind)
+    pairs = null_pairs(runs, NULL_NEAR_WINDOW, int(verify_cfg["planar_null_pairs"]), NULL_SEED, kind)
     null = run_sharded(submaps, pairs, verify_cfg, out / "shards_null", executor, progress, f"null pairs ({kind})")
     null_ok = null.column("ok").to_numpy(zero_copy_only=False)
     values = {name: np.where(null_ok, null.column(name).to_numpy(zero_copy_only=False), 0.0).astype(np.float32)
