@@ -273,7 +273,7 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
 
     from schemas.config import VerifyConfig
     from stages.geometry import correlative as co
-    from stages.geometry.paircheck2d import planar_schema, settle_links
+    from stages.geometry.paircheck2d import append_check_row, planar_schema, settle_links
     from stages.geometry.sensor_settings import derive_settings, measure_scans
     from stages.geometry.submaps import voxelise_xy
 
@@ -283,19 +283,13 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     queries = [co.prepare_query(s, p) for s in scans]
     found = [co.match(queries[k + 1], co.likelihood_field(scans[k], p), p) for k in range(len(scans) - 1)]
     # the temporal registrations calibrate computes (k+1 into k), as a link table
-    table = pa.table({
-        "src": pa.array(np.arange(len(found)), pa.int64()), "dst": pa.array(np.arange(1, len(found) + 1), pa.int64()),
-        "ok": [bool(m["ok"] and m["likelihood"] >= link_min) for m in found],
-        "reason": [m["reason"] or ("" if m["likelihood"] >= link_min else "weak registration") for m in found],
-        "score": pa.array([m["likelihood"] for m in found], pa.float32()),
-        "rmse": pa.array(np.full(len(found), np.nan), pa.float32()),
-        "inliers": pa.array([int(round(1000 * m["score"])) for m in found], pa.int32()),
-        "yaw": pa.array([m["yaw"] for m in found], pa.float32()),
-        "relative_pose": pa.array([co.to_4x4(m["pose"]).reshape(16).tolist() for m in found],
-                                  pa.list_(pa.float64(), 16)),
-        "likelihood": pa.array([m["likelihood"] for m in found], pa.float32()),
-        "margin": pa.array([m["likelihood"] - m.get("second_likelihood", 0.0) for m in found], pa.float32()),
-    }, schema=planar_schema())
+    rows = {name: [] for name in planar_schema().names}
+    for k, m in enumerate(found):
+        append_check_row(rows, k, k + 1, m, "likelihood")
+    weak = [value < link_min for value in rows["likelihood"]]  # --link-min; settle_links gates at LINK_MIN_SCORE
+    rows["ok"] = [ok and not w for ok, w in zip(rows["ok"], weak)]
+    rows["reason"] = [reason or ("weak registration" if w else "") for reason, w in zip(rows["reason"], weak)]
+    table = pa.table(rows, schema=planar_schema())
     if link_handling:  # as calibrate_planar
         store = SimpleNamespace(frames=len(scans), scan=scans.__getitem__, params=p,
                                 meta={"sensor_settings": derived})

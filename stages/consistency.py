@@ -16,10 +16,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from stages.geometry.posegraph import ate_rigid, check_closures, noise_from, relative_to_first
+from stages.geometry.posegraph import (ate_rigid, check_closures, noise_from, odometry_segments, relative_to_first,
+                                       tied_to_a_neighbour)
 from stages.io.odometry import equals_ground_truth, odometry_of, planar_scans
 from stages.learning.labels import load_labels
-from stages.retrieval.propagate import odometry_segments, tied_to_a_neighbour
 
 VERSION = 4  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
 # 3: auto skips a dataset odometry that equals the ground truth; 4: closures to a frame alone in its odometry

@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from stages.learning.labels import csr_contains, load_labels
 from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pair_distances, top_k_pairs,
                                         union_pairs)
-from stages.retrieval.propagate import joined, odometry_segments, propagated_pairs, tied_to_a_neighbour
+from stages.retrieval.propagate import joined, propagated_pairs
 
 VERSION = 6  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
 # 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap, no ground truth as odometry,
@@ -83,7 +83,7 @@ def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, input
     decided ones, the non-negatives and the stretches already joined; those no descriptor proposed are
     labelled "propagated". seed_check (consistency settings): only the closures the robust pose graph keeps
     seed it. Returns the merged (src, dst, proposed_by, predicted pose: 16 numbers or None) and seed counts."""
-    from stages.geometry.posegraph import check_closures, noise_from
+    from stages.geometry.posegraph import check_closures, noise_from, odometry_segments, tied_to_a_neighbour
     from stages.io.odometry import odometry_of, planar_scans
 
     src, dst, proposed = pairs

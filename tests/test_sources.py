@@ -108,7 +108,7 @@ def test_one_closure_predicts_the_revisit_around_it_from_both_sides():
 
 
 def test_a_frame_alone_in_its_odometry_segment_is_not_tied():
-    from stages.retrieval.propagate import tied_to_a_neighbour
+    from stages.geometry.posegraph import tied_to_a_neighbour
 
     # frames 0-1 and 3-5 are chained; frame 2 has no registration to either neighbour, frame 6 is alone in
     # another run (segment ids need not be consecutive)

@@ -167,18 +167,19 @@ def check_planar_shard(task: dict) -> pa.Table:
         if abs(b - a) < task.get("min_gap", 0):
             res = {"ok": False, "reason": f"submaps share scans (|i - j| < {task['min_gap']})", "score": 0.0,
                    "likelihood": 0.0, "second_likelihood": 0.0, "pose": np.eye(3), "yaw": 0.0}
-            _append(rows, a, b, res, task.get("score", "likelihood"))
+            append_check_row(rows, a, b, res, task.get("score", "likelihood"))
             continue
         if a not in fields:
             fields[a] = co.likelihood_field(frames[a], p)
         if b not in queries:
             pts = co.mirrored(frames[b]) if task["mirror"] else frames[b]
             queries[b] = co.prepare_query(pts, p)
-        _append(rows, a, b, co.match(queries[b], fields[a], p), task.get("score", "likelihood"))
+        append_check_row(rows, a, b, co.match(queries[b], fields[a], p), task.get("score", "likelihood"))
     return pa.table(rows, schema=schema)
 
 
-def _append(rows: dict, a: int, b: int, res: dict, score: str) -> None:
+def append_check_row(rows: dict, a: int, b: int, res: dict, score: str) -> None:
+    """One matcher result (correlative.match) as a row of planar_schema() in the column lists rows."""
     rows["src"].append(a)
     rows["dst"].append(b)
     rows["ok"].append(bool(res["ok"]))

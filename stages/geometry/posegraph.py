@@ -336,6 +336,20 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     return poses, weights
 
 
+def odometry_segments(runs: np.ndarray, gaps: np.ndarray) -> np.ndarray:
+    """(N,) one id per unbroken stretch of the odometry: a new one at every run and at every gap (a frame with
+    no registration to an earlier one)."""
+    runs = np.asarray(runs, dtype=np.int64)
+    return runs * (len(runs) + 1) + np.cumsum(np.asarray(gaps, dtype=np.int64))
+
+
+def tied_to_a_neighbour(segments: np.ndarray) -> np.ndarray:
+    """(N,) bool: frames whose odometry segment (segments (N,): one id per unbroken stretch of the chain) holds
+    another frame. A frame alone in its segment floats in the pose graph: a closure to it passes any check."""
+    _, segment_of, size = np.unique(np.asarray(segments), return_inverse=True, return_counts=True)
+    return size[segment_of] > 1
+
+
 def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, *,
                    noise: Noise = Noise(), dof: int = 3, method: str = "pcm+gnc",
                    rotation_only: np.ndarray | None = None, probability: float = 0.99,
@@ -367,7 +381,7 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
     if method in ("pcm+gnc", "pcm") and k:
         t0 = time.perf_counter()
-        segments = runs * (n + 1) + np.concatenate([[0], np.cumsum(weak)])  # odometry-connected stretches
+        segments = odometry_segments(runs, np.concatenate([[False], weak]))
         adjacency = pairwise_consistency(X, src, dst, Z, noise, dof=dof, rotation_only=rot_only,
                                          probability=probability, runs=segments)
         kept = max_clique(adjacency)

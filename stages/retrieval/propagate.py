@@ -78,20 +78,6 @@ def propagated_pairs(odometry: np.ndarray, runs: np.ndarray, src: np.ndarray, ds
     return code[fresh] // n, code[fresh] % n, distance[fresh], pose[fresh]
 
 
-def odometry_segments(runs: np.ndarray, gaps: np.ndarray) -> np.ndarray:
-    """(N,) one id per unbroken stretch of the odometry: a new one at every run and at every gap (a frame with
-    no registration to an earlier one)."""
-    runs = np.asarray(runs, dtype=np.int64)
-    return runs * (len(runs) + 1) + np.cumsum(np.asarray(gaps, dtype=np.int64))
-
-
-def tied_to_a_neighbour(segments: np.ndarray) -> np.ndarray:
-    """(N,) bool: frames whose odometry segment (segments (N,): one id per unbroken stretch of the chain) holds
-    another frame. A frame alone in its segment floats in the pose graph: a closure to it passes any check."""
-    _, segment_of, size = np.unique(np.asarray(segments), return_inverse=True, return_counts=True)
-    return size[segment_of] > 1
-
-
 def joined(positives: tuple[np.ndarray, np.ndarray], src: np.ndarray, dst: np.ndarray, reach: int) -> np.ndarray:
     """(K,) bool: src already has a positive within `reach` frames of dst and dst one within reach of src,
     in the symmetric CSR (indptr, indices sorted per row): that stretch of the revisit is known already."""
