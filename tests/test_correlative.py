@@ -273,6 +273,22 @@ def test_the_step_prior_decides_along_a_corridor_and_nowhere_else(world):
     assert np.hypot(kept_poses[:, 0, 3] - truth[:, 0, 2], kept_poses[:, 1, 3] - truth[:, 1, 2]).max() < 0.05
 
 
+def test_the_step_prior_does_not_move_a_robot_that_stood_still():
+    # a corridor with door frames every 4 m: the robot drives 1 m steps, then stands at x = 20 for 5 scans;
+    # the frames the robot sees pin the standing links at zero, so the prior toward 1 m must leave them
+    stubs = [(x, side * 1.5, x, side * 1.1) for x in range(-40, 80, 4) for side in (-1, 1)]
+    walls = np.array([(-60.0, -1.5, 80.0, -1.5), (-60.0, 1.5, 80.0, 1.5), *stubs])
+    xs = [float(x) for x in range(21)] + [20.0] * 5
+    ranges = [ray_cast(x, 0.0, 0.0, walls, max_range=8.0) for x in xs]
+    store = _planar_store(ranges)
+    rel = np.stack([se2(b - a, 0.0, 0.0) for a, b in zip(xs[:-1], xs[1:])])
+    margin = np.where(np.arange(len(rel)) < 20, 0.3, 0.01)
+    refined, summary = apply_step_prior(store, _links_table(rel, np.ones(len(rel), bool), margin), weight=1.0)
+    poses = np.array(refined.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
+    np.testing.assert_allclose(poses[20:, 0, 3], 0.0, atol=0.05)
+    assert summary["links_kept_against_step_prior"] >= 1
+
+
 def test_too_few_points_is_a_reason_not_a_crash(world):
     p = _params(world[2])
     res = co.match(co.prepare_query(np.zeros((3, 2)), p), co.likelihood_field(np.zeros((0, 2)), p), p)

@@ -238,6 +238,28 @@ def _field_values(src: np.ndarray, fld: Field, poses: np.ndarray, p: MatchParams
     return np.where(inside, fld.levels[0].ravel()[flat], 0.0)
 
 
+def line_fit(src: np.ndarray, fld: Field, poses: np.ndarray, max_distance: float,
+             reach: float = float("inf")) -> np.ndarray:
+    """(K,) how well the points src (M, 2) lie on the map's lines under each of the poses (K, 3, 3): the mean
+    of max(0, 1 - r / max_distance), r the point-to-line distance to the nearest map point within
+    2 max_distance (ICP's residual). Unlike the likelihood field it does not change when a scan slides along
+    a wall whose far, grazing points are sparse. Only points that every pose puts within reach metres of the
+    map's origin count: one beyond what the map's sensor could see is no evidence either way."""
+    src, poses = np.asarray(src, dtype=np.float64), np.asarray(poses, dtype=np.float64)
+    mapped = np.einsum("kij,nj->kni", poses[:, :2, :2], src) + poses[:, None, :2, 2]
+    seen = (np.linalg.norm(mapped, axis=2) <= reach).all(axis=0)
+    if not seen.any() or len(fld.points) == 0:
+        return np.zeros(len(poses))
+    fit = []
+    for q in mapped[:, seen]:
+        d, j = fld.tree.query(q, distance_upper_bound=2.0 * max_distance)
+        near = np.isfinite(d)
+        r = np.full(len(q), np.inf)
+        r[near] = np.abs(np.einsum("ij,ij->i", q[near] - fld.points[j[near]], fld.normals[j[near]]))
+        fit.append(float(np.maximum(0.0, 1.0 - r / max_distance).mean()))
+    return np.asarray(fit)
+
+
 def _seeds(rot: np.ndarray, tx: np.ndarray, ty: np.ndarray, p: MatchParams) -> np.ndarray:
     """3x3 poses of search results (rotation index, translation cells from (-window, -window))."""
     theta = p.thetas[rot]

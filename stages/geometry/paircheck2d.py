@@ -46,6 +46,14 @@ LINK_REPAIR_MIN_MARGIN = 0.2
 LINK_STEP_MIN_CONFIDENT = 20
 LINK_STEP_ICP_ITERATIONS = 20
 LINK_STEP_CHUNK = 400  # links per executor task
+# The prior settles a pose the scans leave open; it must not overrule them: a refined link whose scan lies
+# worse on the previous scan's lines (correlative.line_fit, share of the points) by more than this keeps the
+# searched pose. Where the robot stood still in a corridor the prior pulled the link to a whole step
+# (unthinned aces: 3 links, and the submaps around them turned 21 % of the true pairs' poses wrong); the
+# links it fixed lie better on the lines (median 0.03-0.10 better on the four CARMEN logs). Links off by
+# 0.3 m / 3 degrees, without -> 0.01 / 0.02 / 0.05 (thinned as the pipeline; README): aces 10 -> 9 / 6 / 6,
+# csail 8 -> 4 / 4 / 6, fhw 0, freiburg-campus 75 -> 72 / 75 / 75.
+LINK_STEP_MAX_FIT_DROP = 0.02
 # A link longer than LINK_MAX_STEP_RATIO typical steps fails: no frame of the four CARMEN logs is more than
 # 1.7 typical steps from the previous one, but held links of freiburg-campus jumped 2.25-2.62 m and a repair
 # 4.1 m (its typical step is 1.06 m).
@@ -312,16 +320,21 @@ def typical_step(links: pa.Table) -> np.ndarray | None:
 
 
 def refine_links_chunk(task: dict) -> list[list[float]]:
-    """Executor task: each link (k, 4x4 pose) refined by ICP of scan k+1 against scan k with the step prior;
-    the refined 4x4 poses, flattened."""
+    """Executor task: each link (k, 4x4 pose) refined by ICP of scan k+1 against scan k with the step prior.
+    Returns [(4x4 pose flattened, True where the refined pose fit the scans too much worse and the link
+    kept its pose)]."""
     p = co.MatchParams(**task["match"])
     out = []
     for k, pose in zip(task["src"], task["poses"]):
         fld = co.likelihood_field(task["scans"][k], p)
         planar = np.asarray(pose, dtype=np.float64).reshape(4, 4)[[0, 1, 3]][:, [0, 1, 3]]
-        refined = co.icp_point_to_line(co._subsample(task["scans"][k + 1], 256), fld, planar, p.inlier_distance,
+        query = task["scans"][k + 1]
+        refined = co.icp_point_to_line(co._subsample(query, 256), fld, planar, p.inlier_distance,
                                        LINK_STEP_ICP_ITERATIONS, np.asarray(task["step"]), task["weight"])
-        out.append(co.to_4x4(refined).reshape(16).tolist())
+        reach = float(np.linalg.norm(task["scans"][k], axis=1).max()) if len(task["scans"][k]) else 0.0
+        before, after = co.line_fit(query, fld, np.stack([planar, refined]), p.inlier_distance, reach)
+        refused = bool(before - after > LINK_STEP_MAX_FIT_DROP)
+        out.append((co.to_4x4(planar if refused else refined).reshape(16).tolist(), refused))
     return out
 
 
@@ -330,7 +343,9 @@ def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executo
 
     In a corridor whose ends lie out of range two consecutive scans fit at every shift along it, and the
     search ended near no motion at all: on aces 40 of the 313 links were more than 0.3 m or 3 degrees off the
-    corrected poses, most of them about 1 m short along a corridor. Returns (links, summary)."""
+    corrected poses, most of them about 1 m short along a corridor. A link whose scan lies on the previous
+    one's lines worse by more than LINK_STEP_MAX_FIT_DROP at the refined pose keeps its own (the robot stood
+    still). Returns (links, summary)."""
     step = typical_step(links) if weight > 0 else None
     if step is None:
         return links, {"link_step_prior": None}
@@ -345,8 +360,9 @@ def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executo
         tasks.append({"src": ks, "poses": [poses[r] for r in chunk], "step": step.tolist(), "weight": float(weight),
                       "scans": {j: store.scan(j) for k in ks for j in (k, k + 1)}, "match": store.params.__dict__})
     refined = executor.map(refine_links_chunk, tasks) if executor is not None else map(refine_links_chunk, tasks)
-    moved = []
-    for r, pose in zip(rows.tolist(), (pose for chunk in refined for pose in chunk)):
+    moved, refused = [], 0
+    for r, (pose, kept) in zip(rows.tolist(), (item for chunk in refined for item in chunk)):
+        refused += kept
         moved.append(float(np.hypot(*(np.asarray(pose).reshape(4, 4)[:2, 3] -
                                        np.asarray(poses[r]).reshape(4, 4)[:2, 3]))))
         poses[r] = pose
@@ -356,7 +372,8 @@ def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executo
     links = links.set_column(links.schema.get_field_index("yaw"), "yaw", pa.array(yaw, links.schema.field("yaw").type))
     moved = np.asarray(moved)
     return links, {"link_step_prior": [round(float(v), 3) for v in step],
-                   "links_moved_by_step_prior": int((moved > 0.1).sum()) if len(moved) else 0}
+                   "links_moved_by_step_prior": int((moved > 0.1).sum()) if len(moved) else 0,
+                   "links_kept_against_step_prior": int(refused)}
 
 
 def mark_long_links(links: pa.Table, max_step: float) -> pa.Table:
