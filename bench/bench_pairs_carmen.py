@@ -11,7 +11,10 @@ Each pair is scored by a check;
 per log: ROC AUC of the score, share of true / false pairs accepted at the check's default threshold, share
 of accepted true pairs whose relative pose is within 0.3 m and 3 degrees of the ground truth, share
 unscorable (the check could not score the pair), pairs/s of the pair checks (per-frame preparation, which
-the pipeline does once per frame at ingest / calibrate, is timed apart as prep_s).
+the pipeline does once per frame at ingest / calibrate, is timed apart as prep_s). The corrected poses are
+a SLAM system's output and glitch in places (csail: one frame's heading 11-20 degrees off, the scans
+fitting the matched poses far better); doubtful_ground_truth finds such frames from the scans alone, and
+the *_trusted pose figures leave out the pairs that touch them.
 
 Checks:
   icp       today's check as verify runs it: ingest's verification cloud (verify_voxel 0.75 m, normals),
@@ -135,6 +138,55 @@ def pose_errors(poses: np.ndarray, pairs: np.ndarray, transforms: np.ndarray) ->
     from stages.geometry.se3 import planar_pose_error
 
     return planar_pose_error(transforms, np.linalg.inv(poses[pairs[:, 0]]) @ poses[pairs[:, 1]])
+
+
+# Where the corrected poses are doubtful: a short block of frames whose corrected poses the scans
+# contradict at both ends with errors that cancel (one frame's heading off by 11-20 degrees on csail, the
+# matched poses fitting the scans' lines 0.4-0.6 better than the corrected ones), is a glitch of the
+# corrected log, not of the matcher; pairs touching such frames are left out of the pose figures marked
+# "trusted".
+GT_FIT_GAP = 0.2  # line fit (correlative.line_fit): the match's minus the corrected pose's
+GT_MIN_FIT = 0.4  # the match must fit the scans at least this well
+GT_MAX_BLOCK = 4  # frames between the two contradicted steps
+GT_CANCEL_M, GT_CANCEL_DEG = 0.3, 3.0  # over the block, the chained matches and the corrected poses agree
+
+
+def doubtful_ground_truth(points, poses: np.ndarray) -> np.ndarray:
+    """Frames (sorted) whose corrected pose the consecutive scans contradict, as a block that its
+    neighbours' corrected poses enclose consistently (see GT_FIT_GAP)."""
+    from stages.geometry import correlative as co
+    from stages.geometry.se3 import planar_pose_error
+    from stages.geometry.sensor_settings import derive_settings, measure_scans
+    from stages.geometry.submaps import voxelise_xy
+
+    derived = derive_settings(measure_scans(points), points)
+    p = co.params_from_settings(derived)
+    scans = [voxelise_xy(np.asarray(s, dtype=np.float64)[:, :2], derived["voxel"]) for s in points]
+    planar = np.asarray(poses, dtype=np.float64)[:, [0, 1, 3]][:, :, [0, 1, 3]]
+    truth = np.linalg.inv(planar[:-1]) @ planar[1:]
+    matched, contradicted = np.tile(np.eye(3), (len(truth), 1, 1)), np.zeros(len(truth), dtype=bool)
+    for k in range(len(truth)):
+        if len(scans[k]) == 0 or len(scans[k + 1]) == 0:
+            continue
+        fld = co.likelihood_field(scans[k], p)
+        matched[k] = co.match(co.prepare_query(scans[k + 1], p), fld, p)["pose"]
+        reach = float(np.linalg.norm(scans[k], axis=1).max())
+        fit_truth, fit_match = co.line_fit(scans[k + 1], fld, np.stack([truth[k], matched[k]]), p.inlier_distance,
+                                           reach)
+        contradicted[k] = fit_match >= GT_MIN_FIT and fit_match - fit_truth > GT_FIT_GAP
+    doubtful = set()
+    steps = np.flatnonzero(contradicted)
+    for a, b in zip(steps[:-1], steps[1:]):
+        if b - a > GT_MAX_BLOCK:
+            continue
+        chained = np.eye(3)
+        for k in range(a, b + 1):
+            chained = chained @ matched[k]
+        enclosing = np.linalg.inv(planar[a]) @ planar[b + 1]
+        t_err, r_err = planar_pose_error(co.to_4x4(chained)[None], co.to_4x4(enclosing)[None])
+        if t_err[0] <= GT_CANCEL_M and r_err[0] <= GT_CANCEL_DEG:
+            doubtful.update(range(a + 1, b + 1))
+    return np.array(sorted(doubtful), dtype=np.int64)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -459,6 +511,9 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
     res = CHECKS[name](points, poses, pairs, workers, **kwargs)
     t_err, r_err = pose_errors(poses, pairs, res["transform"])
     acc_true = res["accepted"] & label
+    doubtful = doubtful_ground_truth(points, poses)
+    trusted = ~np.isin(pairs, doubtful).any(axis=1)
+    acc_trusted = acc_true & trusted
     pose_ok = (t_err <= POSE_OK_M) & (r_err <= POSE_OK_DEG)
     row = {
         "log": log, "check": name, "frames": len(points), "true_pairs": int(label.sum()),
@@ -470,6 +525,9 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
         "hard_false_accepted": round(float(res["accepted"][kind == "hard"].mean()), 4),
         "accepted_true_pose_ok": (round(float(pose_ok[acc_true].mean()), 4) if acc_true.any() else None),
         "true_pose_ok_all": round(float(pose_ok[label].mean()), 4),
+        "gt_doubtful_frames": doubtful.tolist(),
+        "accepted_true_pose_ok_trusted": (round(float(pose_ok[acc_trusted].mean()), 4) if acc_trusted.any() else None),
+        "true_pose_ok_all_trusted": round(float(pose_ok[label & trusted].mean()), 4) if (label & trusted).any() else None,
         "unscorable": round(float((~res["ok"]).mean()), 4),
         "pairs_per_s": round(len(pairs) / res["check_s"], 1), "prep_s": round(res["prep_s"], 2),
         "workers": workers, "unscorable_reasons": res.get("reasons", {}), "settings": res.get("settings", {}),
