@@ -142,7 +142,7 @@ def pose_errors(poses: np.ndarray, pairs: np.ndarray, transforms: np.ndarray) ->
 
 # Where the corrected poses are doubtful: a short block of frames whose corrected poses the scans
 # contradict at both ends with errors that cancel (one frame's heading off by 11-20 degrees on csail, the
-# matched poses fitting the scans' lines 0.4-0.6 better than the corrected ones), is a glitch of the
+# matched poses fitting the scans' lines 0.38-0.57 better than the corrected ones), is a glitch of the
 # corrected log, not of the matcher; pairs touching such frames are left out of the pose figures marked
 # "trusted".
 GT_FIT_GAP = 0.2  # line fit (correlative.line_fit): the match's minus the corrected pose's
