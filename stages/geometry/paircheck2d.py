@@ -319,7 +319,7 @@ def typical_step(links: pa.Table) -> np.ndarray | None:
     return np.median(poses[confident][:, :2, 3], axis=0)
 
 
-def refine_links_chunk(task: dict) -> list[list[float]]:
+def refine_links_chunk(task: dict) -> list[tuple[list[float], bool]]:
     """Executor task: each link (k, 4x4 pose) refined by ICP of scan k+1 against scan k with the step prior.
     Returns [(4x4 pose flattened, True where the refined pose fit the scans too much worse and the link
     kept its pose)]."""
