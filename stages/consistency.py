@@ -21,9 +21,9 @@ from stages.geometry.posegraph import (ate_rigid, check_closures, noise_from, od
 from stages.io.odometry import equals_ground_truth, odometry_of, planar_scans
 from stages.learning.labels import load_labels
 
-VERSION = 4  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
+VERSION = 5  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
 # 3: auto skips a dataset odometry that equals the ground truth; 4: closures to a frame alone in its odometry
-# segment are not consistent (unchecked)
+# segment are not consistent (unchecked); 5: planar gaps get a loose step prior (posegraph.PLANAR_GAP_SIGMA_T)
 SECTIONS = ("consistency",)
 CLOSURES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("consistent", pa.bool_()),
                              ("pcm_kept", pa.bool_()), ("gnc_weight", pa.float64())])

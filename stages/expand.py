@@ -22,10 +22,10 @@ from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pa
                                         union_pairs)
 from stages.retrieval.propagate import joined, propagated_pairs
 
-VERSION = 6  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
+VERSION = 7  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
 # 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap, no ground truth as odometry,
 # seeds checked by the robust pose graph (expand.propagation_seeds); 6: no seed touches a frame the odometry
-# does not tie to a neighbour
+# does not tie to a neighbour; 7: the seed check's planar gaps get a loose step prior
 SECTIONS = ("expand",)
 
 CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32()),

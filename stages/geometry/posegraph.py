@@ -44,6 +44,13 @@ class Noise:
     odom_bias_r: float = 0.002  # radians per step of systematic heading drift PCM allows for (grows with steps^2)
 
 
+# Odometry steps of a planar graph that no registration measured (a gap: the chain repeats the pose) get this
+# loose prior instead of none: metres and radians. From the CARMEN runs' caches (consistency rerun, README):
+# ATE csail 2.76 -> 0.85 m, freiburg-campus 7.37 -> 4.51 m, fhw 0.28 m either way; 3D LiDAR keeps a free step.
+PLANAR_GAP_SIGMA_T = 3.0
+PLANAR_GAP_SIGMA_R = 0.7
+
+
 def noise_from(cfg: dict) -> Noise:
     """Noise from the consistency config section's sigma keys."""
     return Noise(odom_t=cfg["odom_sigma_t"], odom_r=cfg["odom_sigma_r"], closure_t=cfg["closure_sigma_t"],
@@ -265,7 +272,8 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
 
     Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers
     (weak_steps (N-1,) True: a step the odometry does not know, e.g. no registration; it gets a loose
-    noise so that closures place the frames after it); the closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
+    noise so that closures place the frames after it: PLANAR_GAP_SIGMA_T / _R in 3-DoF, free in 6-DoF); the
+    closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
     chi-square bound at `probability`. robust=False: plain Levenberg-Marquardt, every weight 1.
     initial_poses: where the solver starts (default: the odometry itself)."""
     import gtsam
@@ -298,7 +306,9 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
             known.append(graph.size())
             graph.add(Prior(i, _gtsam_pose(X[i], dof), first_prior if i == 0 else loose_prior))
     odo_noise = diag(_sigmas(noise.odom_t, noise.odom_r, dof))
-    unknown_step = diag(_sigmas(100.0, math.pi, dof))
+    # planar: a gap still moved a robot by about a step, not anywhere; left free, the chain after a gap in a
+    # stretch with few closures turned as a whole (freiburg-campus, README)
+    unknown_step = diag(_sigmas(*((PLANAR_GAP_SIGMA_T, PLANAR_GAP_SIGMA_R) if dof == 3 else (100.0, math.pi)), dof))
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
     steps = invert_se3(X[:-1]) @ X[1:]
     for i in range(n - 1):
