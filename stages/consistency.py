@@ -16,8 +16,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from stages.geometry.posegraph import (ate_rigid, check_closures, noise_from, odometry_segments, relative_to_first,
-                                       tied_to_a_neighbour)
+from stages.geometry.posegraph import ate_rigid, check_closures, noise_from, relative_to_first
 from stages.io.odometry import equals_ground_truth, odometry_of, planar_scans
 from stages.learning.labels import load_labels
 
@@ -47,18 +46,13 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     result = check_closures(odometry, src, dst, rel, noise=noise_from(cfg), dof=dof, method=cfg["method"],
                             rotation_only=np.full(len(src), panorama), probability=cfg["probability"],
                             runs=runs, weak_steps=gaps[1:])
-    # a frame alone between two failed registrations floats in the graph: a closure to it agrees with any
-    # motion, so the check says nothing about it (csail: 2 of the 4 such closures it kept were 19 m off)
-    checkable = tied_to_a_neighbour(odometry_segments(runs, gaps))
-    unchecked = ~(checkable[src] & checkable[dst]) if len(src) else np.zeros(0, dtype=bool)
-    result.consistent &= ~unchecked
     pq.write_table(pa.table({"src": src, "dst": dst, "consistent": result.consistent, "pcm_kept": result.pcm_kept,
                              "gnc_weight": result.gnc_weight}, schema=CLOSURES_SCHEMA), out / "closures.parquet")
     np.save(out / "odometry.npy", odometry)
     np.save(out / "optimized.npy", relative_to_first(result.poses))
     summary = {"odometry": source, "dof": dof, "frames_without_registration": int(gaps.sum()),
                "closures": int(len(src)), "consistent": int(result.consistent.sum()),
-               "rejected": int((~result.consistent).sum()), "unchecked_floating_frame": int(unchecked.sum()),
+               "rejected": int((~result.consistent).sum()), "unchecked_floating_frame": int(result.unchecked.sum()),
                "method": cfg["method"],
                "seconds": {k: round(v, 3) for k, v in result.seconds.items()}}
     if panorama:

@@ -49,7 +49,7 @@ LINK_STEP_CHUNK = 400  # links per executor task
 # The prior settles a pose the scans leave open; it must not overrule them: a refined link whose scan lies
 # worse on the previous scan's lines (correlative.line_fit, share of the points) by more than this keeps the
 # searched pose. Where the robot stood still in a corridor the prior pulled the link to a whole step
-# (unthinned aces: 3 links, and the submaps around them turned 21 % of the true pairs' poses wrong); the
+# (unthinned aces: 3 links, and the submaps around them left 77 % of the true pairs' poses right, not 98 %); the
 # links it fixed lie better on the lines (median 0.03-0.10 better on the four CARMEN logs). Links off by
 # 0.3 m / 3 degrees, without -> 0.01 / 0.02 / 0.05 (thinned as the pipeline; README): aces 10 -> 9 / 6 / 6,
 # csail 8 -> 4 / 4 / 6, fhw 0, freiburg-campus 75 -> 72 / 75 / 75.

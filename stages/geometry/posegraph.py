@@ -63,6 +63,7 @@ class ConsistencyResult:
     poses: np.ndarray  # (N,4,4) optimised trajectory (the odometry when there is nothing to optimise)
     pcm_kept: np.ndarray  # (K,) bool: in the largest pairwise-consistent set (all True without PCM)
     gnc_weight: np.ndarray  # (K,) float: final GNC weight (nan for closures GNC did not see)
+    unchecked: np.ndarray  # (K,) bool: a frame of the closure is alone in its odometry segment (never consistent)
     seconds: dict = field(default_factory=dict)
 
 
@@ -370,7 +371,8 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     method: "pcm+gnc" (PCM's largest consistent set, then GNC over it: a closure must pass both),
     "gnc" (GNC over all closures), "pcm" (PCM only; poses optimised over the kept set without a robust
     loss), "none" (every closure kept; plain least squares). A PCM set smaller than `min_clique` keeps
-    nothing: a lone closure cannot be checked against another. weak_steps (N-1,) bool: odometry steps
+    nothing: a lone closure cannot be checked against another; nor is a closure to a frame alone in its
+    odometry segment (runs and weak_steps cut the chain) ever consistent. weak_steps (N-1,) bool: odometry steps
     that are unknown (see optimise); PCM does not test loops across them."""
     if method not in METHODS:
         raise ValueError(f"method {method!r}: one of {', '.join(METHODS)}")
@@ -389,9 +391,9 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     n = len(X)
     runs = np.zeros(n, dtype=np.int64) if runs is None else np.asarray(runs, dtype=np.int64)
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
+    segments = odometry_segments(runs, np.concatenate([[False], weak])[:n])
     if method in ("pcm+gnc", "pcm") and k:
         t0 = time.perf_counter()
-        segments = odometry_segments(runs, np.concatenate([[False], weak]))
         adjacency = pairwise_consistency(X, src, dst, Z, noise, dof=dof, rotation_only=rot_only,
                                          probability=probability, runs=segments)
         kept = max_clique(adjacency)
@@ -407,8 +409,14 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     weight[sel] = w
     consistent = kept.copy()
     consistent[sel] = w > 0.5
+    # a frame alone between two failed registrations floats in the graph: a closure to it agrees with any
+    # motion, so the check says nothing about it (csail: 2 of the 4 such closures it kept were 19 m off; one
+    # such wrong closure seeded four more onto its frame in expand)
+    tied = tied_to_a_neighbour(segments)
+    unchecked = ~(tied[src] & tied[dst]) if k else np.zeros(0, dtype=bool)
+    consistent &= ~unchecked
     return ConsistencyResult(consistent=consistent, poses=poses, pcm_kept=kept, gnc_weight=weight,
-                             seconds=seconds)
+                             unchecked=unchecked, seconds=seconds)
 
 
 # --------------------------------------------------------------------------------------------------
