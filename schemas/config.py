@@ -253,6 +253,11 @@ class VerifyConfig(Section):
                               "(prior_translation, prior_rotation_deg) and its likelihood reaches the null's (1 - "
                               "prior_false_accept_rate) quantile: the prediction, not the margin, rules out the "
                               "corridor slid along its axis")
+    polish_poses: bool = Field(True, description="2D laser: every accepted pair's relative pose is refined at one "
+                               "voxel's precision, slid along the direction the scans constrain least to where they "
+                               "lie best on each other's lines, then point-to-line ICP at one voxel; kept when it fits "
+                               "better (the search works at the likelihood field's width, which leaves poses 1-2 m "
+                               "off along paths and corridors: freiburg-campus, README)")
     prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "

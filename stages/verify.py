@@ -9,16 +9,18 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
-from stages.geometry.paircheck2d import PlanarStore, failure_warning, null_rule, reason_counts, uses_correlative
+from stages.geometry.paircheck2d import (PlanarStore, failure_warning, null_rule, polish_poses, reason_counts,
+                                         uses_correlative)
 from stages.geometry.se3 import planar_pose_error
 
-VERSION = 8  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+VERSION = 9  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
 # 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
 # earlier epochs' accepted pairs compete for the closest pair of a frame; 6: 3D LiDAR pairs registered against the
 # earlier frame's local submap, and those that pass against the later frame's too; 7: ICP's settle step solved from
 # its correspondences (one open3d call less per check); 8: 2D laser pairs the propagation predicts accepted by
-# their agreement with the predicted pose (verify.prior_check)
+# their agreement with the predicted pose (verify.prior_check); 9: accepted 2D laser pairs' poses polished at one
+# voxel's precision (verify.polish_poses)
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -116,6 +118,25 @@ def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, scor
     return accepted, np.where(like_temporal, eps, floor).astype(np.float32), why
 
 
+def _polish_accepted(store: PlanarStore, table: pa.Table, pairs: np.ndarray, poses: np.ndarray,
+                     accepted: np.ndarray, executor) -> tuple[pa.Table, int]:
+    """The accepted 2D pairs' relative poses polished at one voxel's precision (paircheck2d.polish_poses);
+    column polish_shift = metres each moved (nan for pairs not accepted). Returns (table, pairs moved > 0.1 m)."""
+    rows = np.flatnonzero(accepted)
+    poses = poses.copy()
+    polished = polish_poses(store, pairs[rows], poses[rows], executor) if len(rows) else np.zeros((0, 4, 4))
+    shift = np.full(len(poses), np.nan, dtype=np.float32)
+    shift[rows] = np.linalg.norm(polished[:, :2, 3] - poses[rows, :2, 3], axis=1)
+    poses[rows] = polished
+    field = table.schema.field("relative_pose")
+    table = table.set_column(table.schema.get_field_index("relative_pose"), field,
+                             pa.array(poses.reshape(-1, 16).tolist(), field.type))
+    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0]).astype(np.float32)
+    table = table.set_column(table.schema.get_field_index("yaw"), table.schema.field("yaw"),
+                             pa.array(yaw, table.schema.field("yaw").type))
+    return table.append_column("polish_shift", pa.array(shift)), int((shift[rows] > 0.1).sum())
+
+
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg = conf["verify"]
     store = FrameStore(inputs["frames"])
@@ -176,6 +197,9 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             accepted = accepted | by_prior
             why[by_prior] = ""
         table = table.append_column("accepted_by_prior", pa.array(by_prior))
+        if planar and cfg["polish_poses"]:
+            table, polished = _polish_accepted(checker, table, np.stack([src, dst], axis=1), poses, accepted,
+                                               env.executor)
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
     fill = (reasons == "") & (why != "")
     reasons[fill] = why[fill]
@@ -198,5 +222,6 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     if warning:
         env.log.warning(warning)
     return {"pairs": len(src), "accepted": int(accepted.sum()), "matcher": "correlative" if planar else "default",
+            **({"poses_polished": polished} if planar and cfg["polish_poses"] else {}),
             "unscorable": counts, "frames_unverifiable": int(len(touched) - len(scored)),
             "pairs_per_s": None if env.elapsed() == 0 else round(len(src) / env.elapsed(), 1)}

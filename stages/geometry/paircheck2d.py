@@ -202,6 +202,39 @@ def append_check_row(rows: dict, a: int, b: int, res: dict, score: str) -> None:
     rows["relative_pose"].append(co.to_4x4(res["pose"]).reshape(16).tolist())
 
 
+POLISH_CHUNK = 200  # accepted pairs per executor task
+
+
+def polish_chunk(task: dict) -> list[list[float]]:
+    """Executor task: each pair's (a, b) pose (4x4, b's frame into a's) polished against a's field
+    (correlative.polish). Returns the 4x4 poses, flattened."""
+    p = co.MatchParams(**task["match"])
+    fields, out = {}, []
+    for (a, b), pose in zip(task["pairs"], task["poses"]):
+        if a not in fields:
+            fields[a] = co.likelihood_field(task["frames"][a], p)
+        planar = np.asarray(pose, dtype=np.float64).reshape(4, 4)[[0, 1, 3]][:, [0, 1, 3]]
+        out.append(co.to_4x4(co.polish(task["frames"][b], fields[a], planar, p)).reshape(16).tolist())
+    return out
+
+
+def polish_poses(store: PlanarStore, pairs: np.ndarray, poses: np.ndarray, executor=None) -> np.ndarray:
+    """(K, 4, 4) the relative poses of accepted pairs (K, 2) polished against the store's frames (submaps in
+    verify), in chunks of POLISH_CHUNK on the executor."""
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    order = np.argsort(pairs[:, 0], kind="stable")  # a chunk reuses the field of each frame a
+    tasks = []
+    for lo in range(0, len(order), POLISH_CHUNK):
+        rows = order[lo:lo + POLISH_CHUNK]
+        chunk = pairs[rows]
+        tasks.append({"pairs": chunk.tolist(), "poses": poses[rows].reshape(-1, 16).tolist(),
+                      "frames": {int(i): store.frame(int(i)) for i in np.unique(chunk)}, "match": store.params.__dict__})
+    done = executor.map(polish_chunk, tasks) if executor is not None else map(polish_chunk, tasks)
+    out = np.array(poses, dtype=np.float64, copy=True).reshape(-1, 4, 4)
+    out[order] = np.array([pose for chunk in done for pose in chunk], dtype=np.float64).reshape(-1, 4, 4)
+    return out
+
+
 def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str = "mirror") -> np.ndarray:
     """Pairs for the empirical null, no ground truth needed.
 
