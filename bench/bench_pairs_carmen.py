@@ -301,6 +301,17 @@ def check_icp(points, poses, pairs, workers: int, derived: bool = False) -> dict
     eps_pair = np.nan_to_num(np.maximum(eps[pairs[:, 0]], eps[pairs[:, 1]]), nan=np.inf)
     threshold = np.maximum(eps_pair, settings["min_fitness"])
     accepted = ok & (score >= threshold) & (rmse <= settings["max_rmse"]) & (translation <= settings["max_translation"])
+    matched = np.stack([r["transform"] for r in res])
+    transform = matched.copy()
+    t0 = time.perf_counter()
+    if defaults.polish_poses and not symmetric:  # as verify: the accepted pairs' poses at one voxel's precision
+        from stages.geometry import correlative as co
+
+        for k in np.flatnonzero(accepted).tolist():
+            a, b = pairs[k].tolist()
+            planar = transform[k][[0, 1, 3]][:, [0, 1, 3]]
+            transform[k] = co.to_4x4(co.polish(_corr_query(state, b).points, _corr_field(state, a), planar, state["p"]))
+    polish_s = time.perf_counter() - t0
     reasons = {}
     for r in res:
         if not r["ok"]:
@@ -484,13 +495,24 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
         accepted &= np.array([_value(r, "likelihood") for r in res]) > likelihood_threshold
         extra = {"threshold_likelihood": round(likelihood_threshold, 4),
                  "null_quantiles_likelihood": np.round(np.quantile(null_lik, [0.5, 0.9, 0.99, 1.0]), 4).tolist()}
+    matched = np.stack([r["transform"] for r in res])
+    transform = matched.copy()
+    t0 = time.perf_counter()
+    if defaults.polish_poses and not symmetric:  # as verify: the accepted pairs' poses at one voxel's precision
+        from stages.geometry import correlative as co
+
+        for k in np.flatnonzero(accepted).tolist():
+            a, b = pairs[k].tolist()
+            planar = transform[k][[0, 1, 3]][:, [0, 1, 3]]
+            transform[k] = co.to_4x4(co.polish(_corr_query(state, b).points, _corr_field(state, a), planar, state["p"]))
+    polish_s = time.perf_counter() - t0
     reasons = {}
     for r in res:
         if not r["ok"]:
             key = r["reason"].split(" (")[0]
             reasons[key] = reasons.get(key, 0) + 1
-    return {"score": score, "ok": ok, "accepted": accepted, "transform": np.stack([r["transform"] for r in res]),
-            "prep_s": prep_s, "check_s": check_s, "reasons": reasons, "null": null,
+    return {"score": score, "ok": ok, "accepted": accepted, "transform": transform, "transform_matched": matched,
+            "prep_s": prep_s, "check_s": check_s, "polish_s": polish_s, "reasons": reasons, "null": null,
             "threshold": round(threshold, 4), **extra,
             "null_quantiles": np.round(np.quantile(null_scores, [0.5, 0.9, 0.99, 1.0]), 4).tolist(),
             "links_ok": round(float(state["link_ok"].mean()), 4),
@@ -532,6 +554,13 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
         "pairs_per_s": round(len(pairs) / res["check_s"], 1), "prep_s": round(res["prep_s"], 2),
         "workers": workers, "unscorable_reasons": res.get("reasons", {}), "settings": res.get("settings", {}),
     }
+    if "transform_matched" in res:  # before verify.polish_poses
+        t_m, r_m = pose_errors(poses, pairs, res["transform_matched"])
+        matched_ok = (t_m <= POSE_OK_M) & (r_m <= POSE_OK_DEG)
+        row["accepted_true_pose_ok_matched"] = round(float(matched_ok[acc_true].mean()), 4) if acc_true.any() else None
+        row["accepted_true_within_1m_matched"] = round(float((t_m[acc_true] <= 1.0).mean()), 4) if acc_true.any() else None
+        row["accepted_true_within_1m"] = round(float((t_err[acc_true] <= 1.0).mean()), 4) if acc_true.any() else None
+        row["polish_ms_per_pair"] = round(1000 * res["polish_s"] / max(1, int(res["accepted"].sum())), 1)
     for key in ("null", "threshold", "threshold_likelihood", "null_quantiles", "null_quantiles_likelihood", "links_ok"):
         if key in res:
             row[key] = res[key]

@@ -289,6 +289,25 @@ def test_the_step_prior_does_not_move_a_robot_that_stood_still():
     assert summary["links_kept_against_step_prior"] >= 1
 
 
+def test_polish_slides_a_pose_along_a_corridor_back_onto_its_door_frames():
+    # a corridor with door frames at irregular spacing: along it only the frames fix the pose; a pose 3
+    # voxels off along the corridor (the likelihood field's plateau) is slid back, and a right pose stays
+    stubs = [(x, side * 1.5, x, side * 1.1) for x, side in [(-3.3, 1), (-1.2, -1), (0.7, 1), (2.9, -1), (4.4, 1),
+                                                            (6.8, -1), (8.1, 1)]]
+    walls = np.array([(-30.0, -1.5, 30.0, -1.5), (-30.0, 1.5, 30.0, 1.5), *stubs])
+    ranges = [ray_cast(x, 0.0, 0.0, walls, beams=361, max_range=8.0) for x in (0.0, 0.4)]
+    p = _params(ranges)
+    map_xy, query_xy = (voxelise_xy(scan_points(r)[:, :2], p.inlier_distance / 2) for r in ranges)
+    fld = co.likelihood_field(map_xy, p)
+    truth = se2(0.4, 0.0, 0.0)
+    np.testing.assert_allclose(np.abs(co.weakest_direction(query_xy, fld, truth, p.inlier_distance)), [1, 0], atol=0.05)
+    off = truth.copy()
+    off[0, 2] += 1.5 * p.inlier_distance
+    polished = co.polish(query_xy, fld, off, p)
+    assert abs(polished[0, 2] - 0.4) < 0.2 * p.inlier_distance < abs(off[0, 2] - 0.4)
+    assert abs(co.polish(query_xy, fld, truth, p)[0, 2] - 0.4) < 0.2 * p.inlier_distance
+
+
 def test_too_few_points_is_a_reason_not_a_crash(world):
     p = _params(world[2])
     res = co.match(co.prepare_query(np.zeros((3, 2)), p), co.likelihood_field(np.zeros((0, 2)), p), p)

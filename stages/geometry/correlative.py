@@ -11,6 +11,9 @@ points within `inlier_distance` of the map after refinement; the mean likelihood
 mean likelihood at the best search result of another pose (second_likelihood: how well the scan fits
 elsewhere, high in corridors and symmetric rooms).
 
+polish refines an accepted pose at one voxel's precision where the field's width leaves a plateau (a slide
+along the weakest direction, then ICP at one voxel).
+
 Vectorised: one numpy gather per level over all (rotation, translation, point) triples; no per-point loops.
 Poses are 3x3 SE(2) matrices mapping query points into the map's frame.
 """
