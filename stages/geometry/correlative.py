@@ -173,11 +173,16 @@ def _search(query: Query, fld: Field, p: MatchParams):
     steps = np.arange(0, last + 1, top)
     ty, tx = (a.ravel() for a in np.meshgrid(steps, steps, indexing="ij"))
     rotations = len(query.base)
+    # the top level scores every rotation at every block: one broadcast sum, row r * blocks + block
+    cells = (query.base[:, None, :] + (ty * n + tx).astype(np.int32)[None, :, None]).reshape(-1, query.base.shape[1])
     rot = np.repeat(np.arange(rotations), len(tx))
     tx, ty = np.tile(tx, rotations), np.tile(ty, rotations)
     for h in range(p.levels, -1, -1):
         flat = fld.levels[h].ravel()
-        score = flat[query.base[rot] + (ty * n + tx).astype(np.int32)[:, None]].sum(axis=1)
+        if h < p.levels:
+            cells = query.base[rot]  # a copy: the offsets are added in place
+            cells += (ty * n + tx).astype(np.int32)[:, None]
+        score = np.take(flat, cells, mode="clip").sum(axis=1)  # in the grid by construction; take is faster
         if h == 0:
             alt = _second_mode(rot, tx, ty, score, p)
         count = p.beam if h else p.refine
