@@ -301,17 +301,6 @@ def check_icp(points, poses, pairs, workers: int, derived: bool = False) -> dict
     eps_pair = np.nan_to_num(np.maximum(eps[pairs[:, 0]], eps[pairs[:, 1]]), nan=np.inf)
     threshold = np.maximum(eps_pair, settings["min_fitness"])
     accepted = ok & (score >= threshold) & (rmse <= settings["max_rmse"]) & (translation <= settings["max_translation"])
-    matched = np.stack([r["transform"] for r in res])
-    transform = matched.copy()
-    t0 = time.perf_counter()
-    if defaults.polish_poses and not symmetric:  # as verify: the accepted pairs' poses at one voxel's precision
-        from stages.geometry import correlative as co
-
-        for k in np.flatnonzero(accepted).tolist():
-            a, b = pairs[k].tolist()
-            planar = transform[k][[0, 1, 3]][:, [0, 1, 3]]
-            transform[k] = co.to_4x4(co.polish(_corr_query(state, b).points, _corr_field(state, a), planar, state["p"]))
-    polish_s = time.perf_counter() - t0
     reasons = {}
     for r in res:
         if not r["ok"]:
