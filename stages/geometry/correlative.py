@@ -180,9 +180,9 @@ def _search(query: Query, fld: Field, p: MatchParams):
     for h in range(p.levels, -1, -1):
         flat = fld.levels[h].ravel()
         if h < p.levels:
-            cells = query.base[rot]  # a copy: the offsets are added in place
-            cells += (ty * n + tx).astype(np.int32)[:, None]
-        score = np.take(flat, cells, mode="clip").sum(axis=1)  # in the grid by construction; take is faster
+            score = flat[query.base[rot] + (ty * n + tx).astype(np.int32)[:, None]].sum(axis=1)
+        else:  # in the grid by construction; take is faster than indexing on this large gather
+            score = np.take(flat, cells, mode="clip").sum(axis=1)
         if h == 0:
             alt = _second_mode(rot, tx, ty, score, p)
         count = p.beam if h else p.refine
