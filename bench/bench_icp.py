@@ -127,7 +127,7 @@ def main() -> None:
 
         per_pair, per_pair_cpu, results = [], [], []
         load_before = os.getloadavg()[0]
-        start = time.perf_counter()
+        start, process_start = time.perf_counter(), time.process_time()
         for _ in range(args.repeats):
             for pair in pairs:
                 t0, c0 = time.perf_counter(), time.thread_time()
@@ -135,6 +135,8 @@ def main() -> None:
                 per_pair_cpu.append(time.thread_time() - c0)
                 per_pair.append(time.perf_counter() - t0)
         single_s = time.perf_counter() - start
+        # every thread of the process: open3d may run threads of its own beside the calling one
+        single_process_cpu_s = time.process_time() - process_start
         count = len(per_pair)
 
         chunks = [pairs[k::8] for k in range(8)]  # a verify stage hands each worker a chunk of pairs
@@ -163,9 +165,10 @@ def main() -> None:
             "single_thread": {"pairs_per_s": round(count / single_s, 1),
                               "ms_per_pair_median": round(1000 * float(np.median(per_pair)), 2),
                               "ms_per_pair_p90": round(1000 * float(np.percentile(per_pair, 90)), 2),
-                              # CPU time of the thread: what the pair costs when the cores are shared
+                              # CPU time of the calling thread alone (cores_busy: all of the process's threads)
                               "cpu_ms_per_pair_median": round(1000 * float(np.median(per_pair_cpu)), 2),
-                              "cpu_ms_per_pair_mean": round(1000 * float(np.mean(per_pair_cpu)), 2)},
+                              "cpu_ms_per_pair_mean": round(1000 * float(np.mean(per_pair_cpu)), 2),
+                              "cores_busy": round(single_process_cpu_s / single_s, 2)},
             "joblib_2_processes": {"pairs_per_s": round(count / parallel_s, 1)},
             "turn_recovered_within_0.1m_2deg": f"{good}/{len(pairs)}",
             "load_average_1min": {"before": round(load_before, 2), "after": round(os.getloadavg()[0], 2)},
