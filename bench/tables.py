@@ -88,11 +88,12 @@ def main() -> None:
     if (d := load("icp")):
         parts.append("### LiDAR verification (Scan Context yaw seeds + point-to-plane ICP)\n" + machine_line(d) + "\n\n"
                      + table(["data", "voxel m", "points / cloud", "pairs/s 1 process", "pairs/s 2 processes",
-                              "CPU ms / pair"],
+                              "CPU ms / pair", "cores busy, 1 process"],
                              [[r["data"].split(" (")[0], r["voxel_m"],
                                f"{r['points_per_cloud']['min']}-{r['points_per_cloud']['max']}",
                                r["single_thread"]["pairs_per_s"], r["joblib_2_processes"]["pairs_per_s"],
-                               r["single_thread"]["cpu_ms_per_pair_median"]] for r in d["runs"]]))
+                               r["single_thread"]["cpu_ms_per_pair_median"],
+                               r["single_thread"].get("cores_busy")] for r in d["runs"]]))
     if (d := load("ransac")):
         parts.append("### Panorama verification (ORB + RANSAC on bearings)\n" + machine_line(d) + "\n\n" + table(
             ["image", "keypoints", "pairs/s 1 process", "pairs/s 2 processes", "keypoint ms / frame"],
