@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 
 from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
 from stages.geometry.paircheck2d import (PlanarStore, failure_warning, null_rule, polish_poses, reason_counts,
-                                         uses_correlative)
+                                         uses_correlative, with_relative_poses)
 from stages.geometry.se3 import planar_pose_error
 
 VERSION = 9  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
@@ -124,17 +124,12 @@ def _polish_accepted(store: PlanarStore, table: pa.Table, pairs: np.ndarray, pos
     column polish_shift = metres each moved (nan for pairs not accepted). Returns (table, pairs moved > 0.1 m)."""
     rows = np.flatnonzero(accepted)
     poses = poses.copy()
-    polished = polish_poses(store, pairs[rows], poses[rows], executor) if len(rows) else np.zeros((0, 4, 4))
+    polished = polish_poses(store, pairs[rows], poses[rows], executor)
     shift = np.full(len(poses), np.nan, dtype=np.float32)
     shift[rows] = np.linalg.norm(polished[:, :2, 3] - poses[rows, :2, 3], axis=1)
     poses[rows] = polished
-    field = table.schema.field("relative_pose")
-    table = table.set_column(table.schema.get_field_index("relative_pose"), field,
-                             pa.array(poses.reshape(-1, 16).tolist(), field.type))
-    yaw = np.arctan2(poses[:, 1, 0], poses[:, 0, 0]).astype(np.float32)
-    table = table.set_column(table.schema.get_field_index("yaw"), table.schema.field("yaw"),
-                             pa.array(yaw, table.schema.field("yaw").type))
-    return table.append_column("polish_shift", pa.array(shift)), int((shift[rows] > 0.1).sum())
+    return (with_relative_poses(table, poses).append_column("polish_shift", pa.array(shift)),
+            int((shift[rows] > 0.1).sum()))
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:

@@ -349,6 +349,11 @@ def mirrored(points_xy: np.ndarray) -> np.ndarray:
     return out
 
 
+def to_3x3(pose: np.ndarray) -> np.ndarray:
+    """The planar part of a 4x4 pose (a row-major list of 16 numbers too) as a 3x3 SE(2) matrix."""
+    return np.asarray(pose, dtype=np.float64).reshape(4, 4)[[0, 1, 3]][:, [0, 1, 3]]
+
+
 def to_4x4(pose: np.ndarray) -> np.ndarray:
     out = np.eye(4)
     out[:2, :2] = pose[:2, :2]

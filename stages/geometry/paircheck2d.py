@@ -202,6 +202,16 @@ def append_check_row(rows: dict, a: int, b: int, res: dict, score: str) -> None:
     rows["relative_pose"].append(co.to_4x4(res["pose"]).reshape(16).tolist())
 
 
+def with_relative_poses(table: pa.Table, poses: np.ndarray) -> pa.Table:
+    """table with its relative_pose column set to poses (K, 4, 4 or K, 16) and its yaw column to their headings."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    for name, values in (("relative_pose", poses.reshape(-1, 16).tolist()),
+                         ("yaw", np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))):
+        column = table.schema.field(name)
+        table = table.set_column(table.schema.get_field_index(name), column, pa.array(values, column.type))
+    return table
+
+
 POLISH_CHUNK = 200  # accepted pairs per executor task
 
 
@@ -213,8 +223,7 @@ def polish_chunk(task: dict) -> list[list[float]]:
     for (a, b), pose in zip(task["pairs"], task["poses"]):
         if a not in fields:
             fields[a] = co.likelihood_field(task["frames"][a], p)
-        planar = np.asarray(pose, dtype=np.float64).reshape(4, 4)[[0, 1, 3]][:, [0, 1, 3]]
-        out.append(co.to_4x4(co.polish(task["frames"][b], fields[a], planar, p)).reshape(16).tolist())
+        out.append(co.to_4x4(co.polish(task["frames"][b], fields[a], co.to_3x3(pose), p)).reshape(16).tolist())
     return out
 
 
@@ -360,7 +369,7 @@ def refine_links_chunk(task: dict) -> list[tuple[list[float], bool]]:
     out = []
     for k, pose in zip(task["src"], task["poses"]):
         fld = co.likelihood_field(task["scans"][k], p)
-        planar = np.asarray(pose, dtype=np.float64).reshape(4, 4)[[0, 1, 3]][:, [0, 1, 3]]
+        planar = co.to_3x3(pose)
         query = task["scans"][k + 1]
         refined = co.icp_point_to_line(co._subsample(query, 256), fld, planar, p.inlier_distance,
                                        LINK_STEP_ICP_ITERATIONS, np.asarray(task["step"]), task["weight"])
@@ -399,10 +408,7 @@ def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executo
         moved.append(float(np.hypot(*(np.asarray(pose).reshape(4, 4)[:2, 3] -
                                        np.asarray(poses[r]).reshape(4, 4)[:2, 3]))))
         poses[r] = pose
-    yaw = [float(np.arctan2(q[4], q[0])) for q in poses]  # row-major 4x4: q[4] = R[1, 0], q[0] = R[0, 0]
-    links = links.set_column(links.schema.get_field_index("relative_pose"), "relative_pose",
-                             pa.array(poses, links.schema.field("relative_pose").type))
-    links = links.set_column(links.schema.get_field_index("yaw"), "yaw", pa.array(yaw, links.schema.field("yaw").type))
+    links = with_relative_poses(links, np.asarray(poses, dtype=np.float64))
     moved = np.asarray(moved)
     return links, {"link_step_prior": [round(float(v), 3) for v in step],
                    "links_moved_by_step_prior": int((moved > 0.1).sum()) if len(moved) else 0,
