@@ -355,28 +355,34 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
             "link_score": np.array([m["likelihood"] for m in found])}
 
 
-def _corr_field(state, i: int):
-    from stages.geometry import correlative as co
+def _corr_submap(state, i: int) -> np.ndarray:
+    """Frame i's submap points, as calibrate writes them (cached per frame)."""
     from stages.geometry.submaps import build_submap
 
+    key = ("submap", i)
+    if key not in state["fields"]:
+        state["fields"][key], _ = build_submap(i, state["scans"], state["links"], state["link_ok"],
+                                               radius=state["radius"], max_frames=state["max_frames"],
+                                               voxel=state["derived"]["voxel"])
+    return state["fields"][key]
+
+
+def _corr_field(state, i: int):
+    from stages.geometry import correlative as co
+
     if i not in state["fields"]:
-        pts, _ = build_submap(i, state["scans"], state["links"], state["link_ok"], radius=state["radius"],
-                              max_frames=state["max_frames"], voxel=state["derived"]["voxel"])
-        state["fields"][i] = co.likelihood_field(pts, state["p"])
+        state["fields"][i] = co.likelihood_field(_corr_submap(state, i), state["p"])
     return state["fields"][i]
 
 
 def _corr_query(state, i: int):
     from stages.geometry import correlative as co
-    from stages.geometry.submaps import build_submap
 
     if state["query"] == "scan":
         return state["queries"][i]
     key = ("q", i)
     if key not in state["fields"]:
-        pts, _ = build_submap(i, state["scans"], state["links"], state["link_ok"], radius=state["radius"],
-                              max_frames=state["max_frames"], voxel=state["derived"]["voxel"])
-        state["fields"][key] = co.prepare_query(pts, state["p"])
+        state["fields"][key] = co.prepare_query(_corr_submap(state, i), state["p"])
     return state["fields"][key]
 
 
@@ -487,13 +493,14 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     matched = np.stack([r["transform"] for r in res])
     transform = matched.copy()
     t0 = time.perf_counter()
-    if defaults.polish_poses and not symmetric:  # as verify: the accepted pairs' poses at one voxel's precision
-        from stages.geometry import correlative as co
+    if defaults.polish_poses and query == "submap" and not symmetric:  # as verify: submap against submap
+        from types import SimpleNamespace
 
-        for k in np.flatnonzero(accepted).tolist():
-            a, b = pairs[k].tolist()
-            planar = transform[k][[0, 1, 3]][:, [0, 1, 3]]
-            transform[k] = co.to_4x4(co.polish(_corr_query(state, b).points, _corr_field(state, a), planar, state["p"]))
+        from stages.geometry.paircheck2d import polish_poses
+
+        rows = np.flatnonzero(accepted)
+        store = SimpleNamespace(frame=lambda i: _corr_submap(state, i), params=state["p"])
+        transform[rows] = polish_poses(store, pairs[rows], transform[rows])
     polish_s = time.perf_counter() - t0
     reasons = {}
     for r in res:
