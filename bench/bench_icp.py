@@ -19,7 +19,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # before open3d loads: one thread
 import argparse
 import json
 import math
-import platform
 import sys
 import time
 from pathlib import Path
@@ -30,6 +29,7 @@ import open3d as o3d
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.common import machine  # noqa: E402
 from stages.geometry.icp import register_lidar_pair, yaw_seeds_from_scan_context  # noqa: E402
 from stages.geometry.scancontext import scan_context  # noqa: E402
 
@@ -117,7 +117,7 @@ def main() -> None:
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     from joblib import Parallel, delayed
 
-    report = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+    report = {"machine": {**machine(), "time_utc": time.strftime("%H:%M", time.gmtime()),
                           "open3d": o3d.__version__, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS")},
               "runs": []}
     for voxel in args.voxel:
