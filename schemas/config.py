@@ -138,6 +138,16 @@ class TrainConfig(Section):
     augment_light: float = Field(1.0, ge=0, le=2, description="panoramas, with augment: strength of the light and "
                                  "clutter augmentation (exposure, gamma, colour balance, cast shadows, occluding "
                                  "blobs; 1 = the ranges in stages/learning/photometric.py); 0 = roll only")
+    passes: int = Field(2, ge=1, description="passes over the queries per epoch, each in a new random order (2: "
+                        "with hard negatives, Recall@1 on reverse:2000 0.877 -> 0.941, README; the paper: 1)")
+    hard_negatives: int = Field(2, ge=0, description="negatives per query drawn from its look-alike places "
+                                "(hard_negative_source; from epoch 2), the rest as before; 0 = random negatives only "
+                                "(the paper; Recall@1 on reverse:2000 0.801 against 0.877 with 2, README)")
+    hard_negative_source: Literal["descriptors", "rejected"] = Field(
+        "descriptors", description="look-alike places of a frame: descriptors = its hard_negative_pool nearest "
+        "frames in the previous epoch's descriptors; rejected = the frames verification rejected it with; both "
+        "leave out the temporal zone, the positives and the positives' temporal neighbours")
+    hard_negative_pool: int = Field(10, ge=1, description="hard_negative_source descriptors: nearest frames kept")
     embed_batch: int = Field(64, ge=1, description="frames per forward when embedding the sequence")
     positives: Literal["any", "verified_first"] = Field(
         "verified_first", description="where a query's positives are drawn from: any = all of P_i (the paper); "

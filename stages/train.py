@@ -11,10 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from stages.describe import ALIGNED_SPECTRA, SPACE_FILE
-from stages.learning.labels import csr_minus, load_labels
+from stages.learning.labels import (around_positives, csr_contains, csr_join, csr_minus, load_labels,
+                                    pairs_to_csr)
 
-VERSION = 3  # 2: cylinder networks also write their feature maps' azimuth spectra (net.rerank_shortlist);
-# 3: train.positives
+VERSION = 4  # 2: cylinder networks also write their feature maps' azimuth spectra (net.rerank_shortlist);
+# 3: train.positives; 4: train.passes and hard negatives
 SECTIONS = ("train", "net", "ingest")  # ingest: the polar rings' range, for net.polar_shift_m
 
 
@@ -51,6 +52,25 @@ def bev_inputs(frames_dir: Path, meta: dict, net: dict) -> tuple[np.ndarray, dic
         {"radius": net["bev_radius"], "voxel": voxel}
 
 
+def hard_negative_sets(cfg: dict, sets: dict, decisions, previous: Path | None, n_frames: int):
+    """Per frame, the look-alike places to draw hard negatives from (CSR), or None: the nearest frames in the
+    previous epoch's descriptors (source "descriptors") or the pairs verification rejected ("rejected"); never
+    a frame of the temporal zone, a positive, or a temporal neighbour of a positive."""
+    if cfg["hard_negatives"] <= 0 or previous is None:
+        return None
+    keep_out = csr_join(sets["nonneg"], around_positives(sets["pos"], sets["temporal"]))
+    if cfg["hard_negative_source"] == "descriptors":
+        from stages.retrieval.neighbours import top_k_pairs
+
+        src, dst = top_k_pairs(np.load(previous / "descriptors.npy"), keep_out, cfg["hard_negative_pool"])
+    else:
+        rejected = ~decisions.column("accepted").to_numpy(zero_copy_only=False)
+        src = decisions.column("src").to_numpy()[rejected].astype(np.int64)
+        dst = decisions.column("dst").to_numpy()[rejected].astype(np.int64)
+    clear = ~csr_contains(keep_out, src, dst)  # keep_out is symmetric, like the pairs
+    return pairs_to_csr(n_frames, src[clear], dst[clear])
+
+
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     import torch
 
@@ -66,7 +86,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         data, bev = bev_inputs(inputs["frames"], meta, net)
     else:
         data = np.load(inputs["frames"] / input_file(modality, net), mmap_mode="r")
-    sets, _ = load_labels(inputs["labels"])
+    sets, decisions = load_labels(inputs["labels"])
     seed = epoch_seed(conf["seed"], env.epoch)
     torch.manual_seed(seed)
     model = build_model(modality, net, tuple(data.shape[1:]), bev).to(env.device)
@@ -81,7 +101,9 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                         light=cfg["augment_light"],
                         polar_shift=(net["polar_shift_m"], conf["ingest"]["min_range"], conf["ingest"]["max_range"])
                         if modality == "lidar" and net["backbone"] == "polar" else None,
-                        preferred=csr_minus(sets["pos"], sets["temporal"]) if cfg["positives"] == "verified_first" else None)
+                        preferred=csr_minus(sets["pos"], sets["temporal"]) if cfg["positives"] == "verified_first" else None,
+                        hard_negatives=hard_negative_sets(cfg, sets, decisions, inputs.get("model"), len(data)),
+                        hard_per_query=cfg["hard_negatives"], passes=cfg["passes"])
     save_checkpoint(out / "checkpoint.pt", model, optimizer, {"epoch": env.epoch, "seed": conf["seed"]})
     (out / "network.json").write_text(json.dumps(network_spec(model), indent=2))
     if net["rerank_shortlist"] > 0 and hasattr(model, "pool"):  # a cylinder network: its maps can be turned

@@ -1,6 +1,9 @@
 """Lazy triplet loss, tuple sampling, the training epoch, embedding and resumable checkpoints."""
 from __future__ import annotations
 
+import tempfile
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -131,6 +134,46 @@ def test_negatives_when_few_frames_are_valid():
     assert _draw_negatives(2, np.array([0, 1, 3, 4, 5, 6, 7]), np.array([2]), 4, 8, rng).tolist() == []
 
 
+def test_hard_negatives_come_first_and_the_rest_as_before():
+    nonneg = np.array([8, 9, 11, 12])
+    in_batch = np.array([3, 8, 10, 40, 41])
+    hard = np.array([60, 70, 80])
+    negatives = _draw_negatives(10, nonneg, in_batch, 4, 100, np.random.default_rng(0), hard, 2)
+    assert len(negatives) == 4 == len(set(negatives.tolist()))
+    assert len(set(negatives[:2].tolist()) & {60, 70, 80}) == 2 and set(negatives[2:].tolist()) <= {3, 40, 41}
+    # no hard negatives: the same draws as without the argument
+    assert (_draw_negatives(10, nonneg, in_batch, 2, 100, np.random.default_rng(3), hard, 0)
+            == _draw_negatives(10, nonneg, in_batch, 2, 100, np.random.default_rng(3))).all()
+
+
+def test_look_alikes_never_include_a_place_the_frame_is_known_to_show():
+    from stages.learning.labels import pairs_to_csr, window_csr
+    from stages.train import hard_negative_sets
+    import pyarrow as pa
+
+    n = 40
+    temporal = window_csr(np.zeros(n, np.int64), 1)
+    pos = pairs_to_csr(n, np.r_[0, 0, 1], np.r_[20, 1, 2])  # frame 0 revisited at 20
+    sets = {"temporal": temporal, "pos": pos, "nonneg": window_csr(np.zeros(n, np.int64), 2)}
+    # the previous epoch's descriptors: 0 looks like 19-21 (the same place) and like 30 (another one)
+    descriptors = np.zeros((n, 2), np.float32)
+    descriptors[:, 0] = np.arange(n)
+    # and 1 looks like 20: 1 is next to 20's positive 0, though 20 is nothing to 1 (the pair must stay out)
+    descriptors[[1, 19, 20, 21, 30]] = [[0.0, 0.12], [0.05, 0.0], [0.0, 0.1], [0.1, 0.1], [0.2, 0.0]]
+    folder = Path(tempfile.mkdtemp())
+    np.save(folder / "descriptors.npy", descriptors)
+    cfg = {"hard_negatives": 2, "hard_negative_source": "descriptors", "hard_negative_pool": 3}
+    hard = hard_negative_sets(cfg, sets, None, folder, n)
+    row = hard[1][hard[0][0]:hard[0][1]].tolist()
+    assert 30 in row and not set(row) & {1, 2, 19, 20, 21}
+    assert not set(hard[1][hard[0][20]:hard[0][21]].tolist()) & {0, 1, 18, 19, 21, 22}
+    decisions = pa.table({"src": [0, 0, 5], "dst": [21, 30, 6], "accepted": [False, False, True]})
+    cfg["hard_negative_source"] = "rejected"
+    hard = hard_negative_sets(cfg, sets, decisions, folder, n)
+    assert hard[1][hard[0][0]:hard[0][1]].tolist() == [30] and hard[1][hard[0][5]:hard[0][6]].tolist() == []
+    assert hard_negative_sets(cfg, sets, decisions, None, n) is None  # the first epoch: no previous one
+
+
 # --- the epoch -------------------------------------------------------------------------------------------------
 
 def test_training_lowers_the_loss():
@@ -144,6 +187,18 @@ def test_training_lowers_the_loss():
     after = full_lazy_loss(model, inputs)
     assert stats["batches"] == 6 and stats["queries"] == 48
     assert after < 0.75 * before, (before, after)
+
+
+def test_passes_visit_every_query_once_per_pass_and_hard_negatives_train():
+    inputs = corridor_clouds(48, 64)
+    model = small_model()
+    optimizer = make_optimizer(model, lr=3e-3)
+    # two far frames per query as its look-alikes (rows sorted, as CSR rows are)
+    hard = (np.arange(49, dtype=np.int64) * 2,
+            np.sort([[(i + 20) % 48, (i + 28) % 48] for i in range(48)], axis=1).ravel().astype(np.int64))
+    stats = train_epoch(model, optimizer, inputs, *epoch_args(48), modality="lidar", augment=False, seed=0,
+                        passes=2, hard_negatives=hard, hard_per_query=1, **EPOCH)
+    assert stats["batches"] == 12 and stats["queries"] == 96 and np.isfinite(stats["loss_mean"])
 
 
 def test_training_cannot_collapse_descriptors_onto_one_point():

@@ -86,6 +86,27 @@ def csr_minus(csr: CSR, other: CSR) -> CSR:
     return indptr, cols[keep]
 
 
+def csr_join(first: CSR, second: CSR) -> CSR:
+    """The union of two CSR sets over the same frames."""
+    rows, cols = csr_pairs(second)
+    return csr_union(first, rows, cols)
+
+
+def around_positives(pos: CSR, temporal: CSR) -> CSR:
+    """For each frame i: its positives and every frame within the temporal window of one of them, i itself
+    left out; symmetric (j near a positive of i puts i in j's row too: a pair serves both ways). Those show the
+    place i is known to show, labelled or not, so none may serve as i's negative."""
+    from scipy.sparse import csr_matrix, identity
+
+    n = len(pos[0]) - 1
+    def matrix(csr: CSR):
+        return csr_matrix((np.ones(len(csr[1]), np.float32), csr[1], csr[0]), shape=(n, n))
+
+    reach = (matrix(pos) @ (matrix(temporal) + identity(n, np.float32, format="csr"))).tocoo()
+    keep = reach.row != reach.col
+    return pairs_to_csr(n, reach.row[keep].astype(np.int64), reach.col[keep].astype(np.int64))
+
+
 def radius_csr(positions: np.ndarray, radius: float) -> CSR:
     """Frames within `radius` metres (self excluded), from a KD-tree: never an N x N matrix."""
     from scipy.spatial import cKDTree

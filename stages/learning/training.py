@@ -120,12 +120,16 @@ def _in_sorted(row: np.ndarray, candidates: np.ndarray) -> np.ndarray:
 
 
 def _draw_negatives(frame: int, nonneg: np.ndarray, in_batch: np.ndarray, count: int, n_frames: int,
-                    rng: np.random.Generator) -> np.ndarray:
-    """Up to `count` distinct valid negatives of `frame`: in-batch frames first, then random top-up."""
-    pool = in_batch[(in_batch != frame) & ~_in_sorted(nonneg, in_batch)]
-    if len(pool) >= count:
-        return rng.choice(pool, size=count, replace=False)
-    chosen = list(pool)
+                    rng: np.random.Generator, hard: np.ndarray | None = None, hard_count: int = 0) -> np.ndarray:
+    """Up to `count` distinct valid negatives of `frame`: up to `hard_count` from `hard` (its hard negatives,
+    already valid), then in-batch frames, then random top-up."""
+    first = np.zeros(0, np.int64)
+    if hard is not None and hard_count > 0 and len(hard):
+        first = rng.choice(hard, size=min(hard_count, len(hard)), replace=False).astype(np.int64)
+    pool = in_batch[(in_batch != frame) & ~_in_sorted(nonneg, in_batch) & ~np.isin(in_batch, first)]
+    if len(first) + len(pool) >= count:
+        return np.concatenate([first, rng.choice(pool, size=count - len(first), replace=False)])
+    chosen = list(first) + list(pool)
     excluded_self = 0 if _in_sorted(nonneg, np.array([frame]))[0] else 1
     available = n_frames - len(nonneg) - excluded_self  # every valid negative in the sequence
     target = min(count, available)
@@ -209,8 +213,10 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
                 negatives_per_query: int, margin: float, augment: bool, seed: int, device: str = "cpu",
                 progress: Callable | None = None, bev_shift: float = 0.0, light: float = 0.0,
                 polar_shift: tuple[float, float, float] | None = None,
-                preferred: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
-    """One pass over every frame that has a positive, as a query, in a seeded random order.
+                preferred: tuple[np.ndarray, np.ndarray] | None = None,
+                hard_negatives: tuple[np.ndarray, np.ndarray] | None = None, hard_per_query: int = 0,
+                passes: int = 1) -> dict[str, Any]:
+    """`passes` passes over every frame that has a positive, as a query, each in a seeded random order.
 
     inputs (N, P, 3) lidar or (N, 3, H, W) panorama float32, possibly an np.memmap (read batch by batch).
     Positives of i: pos_indices[pos_indptr[i]:pos_indptr[i+1]]; nonneg likewise (temporal exclusion zone
@@ -220,7 +226,8 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
     with augment, polar images also step by up to that many metres in a random direction. preferred (a CSR
     subset of the positives, e.g. the verified ones): a query that has any draws its positives from those
     alone, because the lazy triplet loss learns from the closest positive only, and a temporal neighbour
-    drawn beside a revisit from the other lane is always the closer one."""
+    drawn beside a revisit from the other lane is always the closer one. hard_negatives (CSR of valid negatives
+    per frame, e.g. look-alike places): up to hard_per_query of a query's negatives are drawn from its row."""
     started = time.perf_counter()
     _frame_shape(modality, inputs)
     n_frames = int(inputs.shape[0])
@@ -228,6 +235,8 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
     nonneg_indptr, nonneg_indices = _check_csr("non-negatives", nonneg_indptr, nonneg_indices, n_frames)
     if preferred is not None:
         preferred = _check_csr("preferred positives", *preferred, n_frames)
+    if hard_negatives is not None:
+        hard_negatives = _check_csr("hard negatives", *hard_negatives, n_frames)
     if min(queries_per_batch, positives_per_query, negatives_per_query) < 1:
         raise PipelineError("queries_per_batch, positives_per_query and negatives_per_query must be >= 1",
                             where="train")
@@ -239,7 +248,7 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
     row_of_entry = np.repeat(np.arange(n_frames), np.diff(pos_indptr))
     self_loops = np.bincount(row_of_entry[pos_indices == row_of_entry], minlength=n_frames)
     queries = np.flatnonzero(np.diff(pos_indptr) - self_loops > 0)
-    queries = queries[rng.permutation(len(queries))]
+    queries = np.concatenate([queries[rng.permutation(len(queries))] for _ in range(passes)])
     n_batches = -(-len(queries) // queries_per_batch)
     batch_ids = range(n_batches)
     if progress is not None:
@@ -254,7 +263,10 @@ def train_epoch(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: np.n
             positives.append(draw_positives(int(q), (pos_indptr, pos_indices), preferred, positives_per_query, rng))
         in_batch = np.unique(np.concatenate([batch_queries, *positives]))
         negatives = [_draw_negatives(int(q), nonneg_indices[nonneg_indptr[q]:nonneg_indptr[q + 1]], in_batch,
-                                     negatives_per_query, n_frames, rng) for q in batch_queries]
+                                     negatives_per_query, n_frames, rng,
+                                     None if hard_negatives is None else
+                                     hard_negatives[1][hard_negatives[0][q]:hard_negatives[0][q + 1]],
+                                     min(hard_per_query, negatives_per_query)) for q in batch_queries]
         unique = np.unique(np.concatenate([in_batch, *negatives]))  # sorted: memmap reads stay forward
 
         frames = _to_tensor(inputs[unique], device)
