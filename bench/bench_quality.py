@@ -124,7 +124,8 @@ def main() -> None:
             tables = json.loads(previous.read_text())["tables"] if previous.is_file() else {}
             done = {r["variant"]: r for r in tables.get(spec, [])}
             done[name] = rows[-1]
-            tables[spec] = [done[v] for v in order if v in done]
+            # rows labelled by hand (earlier code, other settings) stay after the sweep's own
+            tables[spec] = [done[v] for v in order if v in done] + [r for v, r in done.items() if v not in order]
             save("quality", {"tables": tables})
     print(RESULTS / "quality.json")
 
