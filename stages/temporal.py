@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from schemas.errors import DatasetError
-from stages.learning.labels import csr_pairs, empty_decisions, pairs_to_csr, radius_csr, save_labels, window_csr
+from stages.learning.labels import csr_join, empty_decisions, radius_csr, save_labels, window_csr
 
 VERSION = 1
 SECTIONS = ("temporal",)
@@ -33,11 +33,8 @@ def supervised_sets(runs: np.ndarray, positions: np.ndarray, window: int, negati
                     positive_radius: float, negative_radius: float) -> dict:
     sets = temporal_sets(runs, window, negative_factor)
     pos = radius_csr(positions, positive_radius)
-    near = radius_csr(positions, negative_radius)
-    rows, cols = csr_pairs(near)
-    zone_rows, zone_cols = csr_pairs(sets["nonneg"])
     sets["pos"] = pos
-    sets["nonneg"] = pairs_to_csr(len(runs), np.concatenate([rows, zone_rows]), np.concatenate([cols, zone_cols]))
+    sets["nonneg"] = csr_join(sets["nonneg"], radius_csr(positions, negative_radius))
     return sets
 
 
