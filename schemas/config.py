@@ -198,7 +198,10 @@ class VerifyConfig(Section):
     min_points: int = Field(50, ge=3, description="clouds with fewer points are rejected")
     min_fitness: float = Field(0.5, ge=0, le=1, description="absolute floor of ICP fitness")
     max_rmse: float = Field(0.5, gt=0, description="metres; ceiling of ICP inlier RMSE")
-    max_translation: float = Field(3.0, gt=0, description="metres; verified pairs are at most this far apart")
+    max_translation: float = Field(2.9, gt=0, description="metres; LiDAR pairs are accepted when registered at "
+                                   "most this far apart, a little inside the place radius (evaluate.radius, 3 m): "
+                                   "at 3.0, 43 of the 231 pairs of reverse:2000 registered 2.9-3.0 m apart lay just "
+                                   "beyond 3 m, registrations being good to about 2 cm (README)")
     ratio: float = Field(0.8, gt=0, lt=1, description="Lowe ratio test of keypoint matching")
     ransac_threshold_deg: float = Field(1.0, gt=0, description="degrees; angular epipolar inlier threshold")
     ransac_iterations: int = Field(500, ge=1, description="RANSAC iterations")
