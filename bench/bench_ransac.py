@@ -18,7 +18,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse
 import json
 import math
-import platform
 import sys
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from bench.common import machine  # noqa: E402
 
 import cv2  # noqa: E402
 from joblib import Parallel, delayed  # noqa: E402
@@ -145,8 +145,7 @@ def main() -> None:
                      "pairs_per_s_wall_all_repeats": [round(len(jobs) / w, 1) for w in walls]},
         "two_processes": {"pairs_per_s_wall": round(len(jobs) / wall2, 1),
                           "pairs_per_s_wall_all_repeats": [round(len(jobs) / w, 1) for w in walls2]},
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "opencv": cv2.__version__,
-                    "load_average_1min": round(os.getloadavg()[0], 2)},
+        "machine": {**machine(), "opencv": cv2.__version__, "time_utc": time.strftime("%H:%M", time.gmtime())},
     }
     for kind in ("moved", "rolled", "unrelated"):
         picked = [(r, t) for r, (k, t) in zip(results, truths) if k == kind]
