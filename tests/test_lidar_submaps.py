@@ -116,3 +116,17 @@ def test_the_density_image_seed_recovers_a_turned_and_shifted_kitti_scan():
     assert inliers >= 10, inliers
     moved_by, turned_by = pose_error(seed, truth)
     assert moved_by < 1.0 and turned_by < 3.0, (moved_by, turned_by)
+
+
+def test_a_lidar_pair_registered_at_the_place_radius_is_not_accepted():
+    """verify.max_translation sits inside evaluate.radius: a registration is good to a few centimetres, so a
+    pair registered at the radius's edge is as likely beyond it as inside."""
+    from schemas.config import EvaluateConfig
+    from stages.geometry.paircheck import _passes
+
+    cfg = VerifyConfig().model_dump()
+    assert cfg["max_translation"] < EvaluateConfig().radius
+    params = check_params(cfg)
+    for metres, accepted in ((2.85, True), (2.95, False), (3.0, False)):
+        res = {"ok": True, "fitness": 0.9, "rmse": 0.1, "transform": rigid(0.3, [0.0, metres, 0.0])}
+        assert _passes(res, 0.8, params) is accepted, metres
