@@ -119,8 +119,8 @@ def test_the_density_image_seed_recovers_a_turned_and_shifted_kitti_scan():
 
 
 def test_a_lidar_pair_registered_at_the_place_radius_is_not_accepted():
-    """verify.max_translation sits inside evaluate.radius: a registration is good to a few centimetres, so a
-    pair registered at the radius's edge is as likely beyond it as inside."""
+    """verify.max_translation sits inside evaluate.radius: registrations are good to a few centimetres, so a
+    pair registered within a few centimetres of the radius may well lie beyond it."""
     from schemas.config import EvaluateConfig
     from stages.geometry.paircheck import _passes
 
