@@ -1,9 +1,6 @@
 """Lazy triplet loss, tuple sampling, the training epoch, embedding and resumable checkpoints."""
 from __future__ import annotations
 
-import tempfile
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -146,7 +143,7 @@ def test_hard_negatives_come_first_and_the_rest_as_before():
             == _draw_negatives(10, nonneg, in_batch, 2, 100, np.random.default_rng(3))).all()
 
 
-def test_look_alikes_never_include_a_place_the_frame_is_known_to_show():
+def test_look_alikes_never_include_a_place_the_frame_is_known_to_show(tmp_path):
     from stages.learning.labels import pairs_to_csr, window_csr
     from stages.train import hard_negative_sets
     import pyarrow as pa
@@ -160,7 +157,7 @@ def test_look_alikes_never_include_a_place_the_frame_is_known_to_show():
     descriptors[:, 0] = np.arange(n)
     # and 1 looks like 20: 1 is next to 20's positive 0, though 20 is nothing to 1 (the pair must stay out)
     descriptors[[1, 19, 20, 21, 30]] = [[0.0, 0.12], [0.05, 0.0], [0.0, 0.1], [0.1, 0.1], [0.2, 0.0]]
-    folder = Path(tempfile.mkdtemp())
+    folder = tmp_path
     np.save(folder / "descriptors.npy", descriptors)
     cfg = {"hard_negatives": 2, "hard_negative_source": "descriptors", "hard_negative_pool": 3}
     hard = hard_negative_sets(cfg, sets, None, folder, n)
