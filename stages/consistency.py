@@ -28,24 +28,40 @@ CLOSURES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("consist
                              ("pcm_kept", pa.bool_()), ("gnc_weight", pa.float64())])
 
 
-def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
-    cfg = conf["consistency"]
+def graph_inputs(cfg: dict, inputs: dict[str, Path]) -> dict:
+    """What the check takes, from the stage's inputs (frames, calibration, labels): the odometry, its source
+    and gaps, the runs, the accepted closures (src, dst, relative poses), dof and whether the closures
+    constrain the heading only (panoramas)."""
     frames_dir = inputs["frames"]
     meta = json.loads((frames_dir / "meta.json").read_text())
-    frames = pq.read_table(frames_dir / "frames.parquet")
-    runs = frames.column("run").to_numpy().astype(np.int64)
+    runs = pq.read_table(frames_dir / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
     odometry, source, gaps = odometry_of(cfg["odometry"], frames_dir, inputs.get("calibration"), runs,
                                          cfg["odometry_min_fitness"])
     _, decisions = load_labels(inputs["labels"])
     accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
     src = accepted.column("src").to_numpy().astype(np.int64)
-    dst = accepted.column("dst").to_numpy().astype(np.int64)
-    rel = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     panorama = meta["modality"] == "panorama"
-    dof = 3 if panorama or planar_scans(frames_dir) else 6
-    result = check_closures(odometry, src, dst, rel, noise=noise_from(cfg), dof=dof, method=cfg["method"],
-                            rotation_only=np.full(len(src), panorama), probability=cfg["probability"],
-                            runs=runs, weak_steps=gaps[1:])
+    return {"odometry": odometry, "source": source, "gaps": gaps, "runs": runs, "src": src,
+            "dst": accepted.column("dst").to_numpy().astype(np.int64),
+            "relative": np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4),
+            "dof": 3 if panorama or planar_scans(frames_dir) else 6, "panorama": panorama}
+
+
+def check(cfg: dict, graph: dict, **options):
+    """check_closures on graph_inputs' values with the stage's settings (options: check_closures' others)."""
+    return check_closures(graph["odometry"], graph["src"], graph["dst"], graph["relative"], noise=noise_from(cfg),
+                          dof=graph["dof"], method=cfg["method"],
+                          rotation_only=np.full(len(graph["src"]), graph["panorama"]),
+                          probability=cfg["probability"], runs=graph["runs"], weak_steps=graph["gaps"][1:], **options)
+
+
+def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
+    cfg = conf["consistency"]
+    frames_dir = inputs["frames"]
+    graph = graph_inputs(cfg, inputs)
+    odometry, source, gaps, src, dst = (graph[k] for k in ("odometry", "source", "gaps", "src", "dst"))
+    panorama, dof = graph["panorama"], graph["dof"]
+    result = check(cfg, graph)
     pq.write_table(pa.table({"src": src, "dst": dst, "consistent": result.consistent, "pcm_kept": result.pcm_kept,
                              "gnc_weight": result.gnc_weight}, schema=CLOSURES_SCHEMA), out / "closures.parquet")
     np.save(out / "odometry.npy", odometry)

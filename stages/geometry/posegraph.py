@@ -32,6 +32,10 @@ METHODS = ("pcm+gnc", "gnc", "pcm", "none")
 # Levenberg-Marquardt iterations inside each GNC step (GTSAM's default 100): the same verdicts and poses on
 # the CARMEN freiburg campus log (2,008 poses, 756 closures) in a third of the time.
 LM_ITERATIONS = 20
+# GNC's control parameter mu grows by this factor per step (GTSAM's default 1.4): the same verdicts on twelve
+# finished runs (CARMEN logs, KITTI, simulated towns; bench/bench_consistency_speed.py) in 50-70 % of the time
+# where it takes over a second (a 4,000-frame town, 24,000 closures: 28 GNC steps at 1.4, 24.1 -> 16.5 s)
+GNC_MU_STEP = 2.0
 
 
 @dataclass(frozen=True)
@@ -268,7 +272,7 @@ def _sigmas(t: float, r: float, dof: int) -> np.ndarray:
 def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, noise: Noise, *,
              dof: int = 3, rotation_only: np.ndarray | None = None, probability: float = 0.99,
              runs: np.ndarray | None = None, robust: bool = True, weak_steps: np.ndarray | None = None,
-             initial_poses: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+             initial_poses: np.ndarray | None = None, mu_step: float = GNC_MU_STEP) -> tuple[np.ndarray, np.ndarray]:
     """(optimised poses (N,4,4), per-closure GNC weight (K,)) for odometry + closures.
 
     Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers
@@ -276,7 +280,7 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     noise so that closures place the frames after it: PLANAR_GAP_SIGMA_T / _R in 3-DoF, free in 6-DoF); the
     closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
     chi-square bound at `probability`. robust=False: plain Levenberg-Marquardt, every weight 1.
-    initial_poses: where the solver starts (default: the odometry itself)."""
+    initial_poses: where the solver starts (default: the odometry itself). mu_step: GNC's graduation factor."""
     import gtsam
 
     X = np.asarray(odometry, dtype=np.float64)
@@ -331,6 +335,7 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
         lm.setMaxIterations(LM_ITERATIONS)
         params = gtsam.GncLMParams(lm)
         params.setLossType(gtsam.GncLossType.TLS)
+        params.setLambdaStep(mu_step)
         params.setKnownInliers(known)
         optimizer = gtsam.GncLMOptimizer(graph, initial, params)
         optimizer.setInlierCostThresholdsAtProbability(probability)
@@ -365,7 +370,7 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
                    noise: Noise = Noise(), dof: int = 3, method: str = "pcm+gnc",
                    rotation_only: np.ndarray | None = None, probability: float = 0.99,
                    runs: np.ndarray | None = None, weak_steps: np.ndarray | None = None,
-                   min_clique: int = 2) -> ConsistencyResult:
+                   min_clique: int = 2, mu_step: float = GNC_MU_STEP) -> ConsistencyResult:
     """Which closures are consistent with the odometry and with each other, and the optimised poses.
 
     method: "pcm+gnc" (PCM's largest consistent set, then GNC over it: a closure must pass both),
@@ -403,7 +408,8 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     t0 = time.perf_counter()
     sel = np.flatnonzero(kept)
     poses, w = optimise(X, src[sel], dst[sel], Z[sel], noise, dof=dof, rotation_only=rot_only[sel],
-                        probability=probability, runs=runs, robust=method in ("pcm+gnc", "gnc"), weak_steps=weak)
+                        probability=probability, runs=runs, robust=method in ("pcm+gnc", "gnc"), weak_steps=weak,
+                        mu_step=mu_step)
     seconds["optimise"] = time.perf_counter() - t0
     weight = np.full(k, np.nan)
     weight[sel] = w
