@@ -243,8 +243,9 @@ def test_a_panorama_run_draws_matched_keypoints(sim_panorama, tmp_path_factory, 
 
     root = Path(__file__).resolve().parents[1]
     run_dir = tmp_path_factory.mktemp("pano-run") / "run"
+    # one epoch verifies the same 106 closures as two here (31 s against 42 s); the drawing is what is tested
     result = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(sim_panorama), "--out", str(run_dir),
-                             "--epochs", "2", "--set", "train.queries_per_batch=8", "--set", "run.torch_threads=1",
+                             "--epochs", "1", "--set", "train.queries_per_batch=8", "--set", "run.torch_threads=1",
                              "--quiet"], capture_output=True, text=True, cwd=root, timeout=900,
                             env=dict(os.environ, PYTHONPATH=str(root)))
     assert result.returncode == 0, result.stderr
