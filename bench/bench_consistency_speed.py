@@ -33,10 +33,14 @@ RESULTS = REPO / "bench" / "results"
 
 
 def cache_entry(run: Path, stage: str) -> Path:
-    """The stage's cache folder of the run's last epoch (or its only one)."""
-    entries = [(json.loads((d / "manifest.json").read_text()).get("epoch") or 0, d)
-               for d in (run / "cache" / stage).iterdir() if (d / "manifest.json").is_file()]
-    return max(entries)[1]
+    """The stage's cache folder of the run's last epoch, the newest of them (a cache can hold entries of
+    earlier settings)."""
+    entries = []
+    for d in (run / "cache" / stage).iterdir():
+        if (d / "manifest.json").is_file():
+            manifest = json.loads((d / "manifest.json").read_text())
+            entries.append((manifest.get("epoch") or 0, manifest["created"], d))
+    return max(entries)[2]
 
 
 def ground_truth(run: Path) -> np.ndarray | None:
