@@ -1,14 +1,18 @@
-"""Bench: the consistency check's time against GNC's graduation factor (posegraph.GNC_MU_STEP), on finished runs.
+"""Bench: the consistency check's time and verdicts against one of its settings, on finished runs: GNC's
+graduation factor (posegraph.GNC_MU_STEP, --vary mu_step) or the chi-square inlier bound
+(consistency.probability, --vary probability).
 
 For each run folder given, the consistency stage's inputs are read from the run's cache (the last epoch's
-merged decisions, its odometry) and the check is run with each factor in --mu-steps, in turn, --repeats
-times (the fastest counts). Reported per run and factor: seconds, consistent closures, verdicts that differ
-from the first factor's, the RMS distance between the two optimised trajectories (after a rigid alignment),
+merged decisions, its odometry) and the check is run with each value in --values, in turn, --repeats
+times (the fastest counts). Reported per run and value: seconds, consistent closures, verdicts that differ
+from the first value's, the RMS distance between the two optimised trajectories (after a rigid alignment),
 and, where the run has ground truth (export/frames.parquet gt_*), the consistent closures' correctness (2D
 laser: relative pose within 1 m of the ground truth's; otherwise the two frames within 3 m) and the
 optimised trajectory's ATE.
 
-  .venv/bin/python bench/bench_consistency_speed.py RUN [RUN ...] [--mu-steps 1.4 2.0] [--out FILE]
+  .venv/bin/python bench/bench_consistency_speed.py RUN [RUN ...] [--vary mu_step --values 1.4 2.0] [--out FILE]
+  .venv/bin/python bench/bench_consistency_speed.py RUN [RUN ...] --vary probability --values 0.99 0.95 \
+      --out bench/results/consistency_probability.json
 """
 from __future__ import annotations
 
@@ -56,7 +60,7 @@ def ground_truth(run: Path) -> np.ndarray | None:
     return poses
 
 
-def bench_run(run: Path, mu_steps: list[float], repeats: int) -> dict:
+def bench_run(run: Path, vary: str, values: list[float], repeats: int) -> dict:
     cfg = json.loads((cache_entry(run, "consistency") / "manifest.json").read_text())["conf"]["consistency"]
     inputs = {"frames": cache_entry(run, "ingest"), "calibration": cache_entry(run, "calibrate"),
               "labels": cache_entry(run, "merge")}
@@ -71,13 +75,16 @@ def bench_run(run: Path, mu_steps: list[float], repeats: int) -> dict:
         else:
             correct = np.linalg.norm(truth[src, :3, 3] - truth[dst, :3, 3], axis=1) <= 3.0
     rows, first = [], None
-    for step in mu_steps:
+    for value in values:
         seconds = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            result = consistency.check(cfg, graph, mu_step=step)
+            if vary == "mu_step":
+                result = consistency.check(cfg, graph, mu_step=value)
+            else:
+                result = consistency.check({**cfg, vary: value}, graph)
             seconds.append(time.perf_counter() - t0)
-        row = {"mu_step": step, "seconds": round(min(seconds), 3), "consistent": int(result.consistent.sum())}
+        row = {vary: value, "seconds": round(min(seconds), 3), "consistent": int(result.consistent.sum())}
         if first is None:
             first = result
         row["verdicts_differing"] = int((result.consistent != first.consistent).sum())
@@ -98,11 +105,12 @@ def bench_run(run: Path, mu_steps: list[float], repeats: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("runs", type=Path, nargs="+")
-    parser.add_argument("--mu-steps", type=float, nargs="+", default=[1.4, 2.0])
+    parser.add_argument("--vary", choices=("mu_step", "probability"), default="mu_step")
+    parser.add_argument("--values", type=float, nargs="+", default=[1.4, 2.0])
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", type=Path, default=RESULTS / "consistency_speed.json")
     args = parser.parse_args()
-    results = [bench_run(run, args.mu_steps, args.repeats) for run in args.runs]
+    results = [bench_run(run, args.vary, args.values, args.repeats) for run in args.runs]
     args.out.write_text(json.dumps({"machine": machine(), "runs": results}, indent=2) + "\n")
     print("wrote", args.out)
 

@@ -337,7 +337,9 @@ class ConsistencyConfig(Section):
     odom_bias_r: float = Field(0.002, ge=0, description="radians per step of systematic heading drift PCM allows")
     closure_sigma_t: float = Field(0.2, gt=0, description="metres; loop-closure translation noise")
     closure_sigma_r: float = Field(0.05, gt=0, description="radians; loop-closure rotation noise")
-    probability: float = Field(0.99, gt=0, lt=1, description="chi-square inlier bound of GNC and PCM")
+    probability: float = Field(
+        0.95, gt=0, lt=1, description="chi-square inlier bound of GNC and PCM; 0.99 kept 15 wrong closures of "
+        "freiburg-campus's 1,322 against 13 (and 5 of fhw's 1,242 against 3), the same closures judged (README)")
     keep_rejected: bool = Field(False, description="also write closures judged inconsistent into "
                                 "loop_closures.g2o and the DeepMapping2 arrays")
 
