@@ -176,3 +176,20 @@ def test_check_closures_refuses_unknown_method_and_dof():
         check_closures(gt, [0], [5], gt[:1], method="magic")
     with pytest.raises(ValueError, match="dof"):
         check_closures(gt, [0], [5], gt[:1], dof=4)
+
+
+@pytest.mark.parametrize("dof", [3, 6])
+def test_gnc_mu_step_changes_speed_not_verdicts(dof):
+    """GNC_MU_STEP (2.0) against GTSAM's default 1.4 on the drifting loop with lone and streaked false
+    closures: the same verdicts and, within a centimetre, the same optimised trajectory."""
+    from stages.geometry.posegraph import GNC_MU_STEP
+
+    rng = np.random.default_rng(7)
+    gt = relative_to_first(loop())
+    odo = relative_to_first(drift(gt, rng))
+    src, dst, rel, good = closures(gt, rng)
+    default = check_closures(odo, src, dst, rel, dof=dof, method="gnc", mu_step=1.4)
+    faster = check_closures(odo, src, dst, rel, dof=dof, method="gnc", mu_step=GNC_MU_STEP)
+    assert GNC_MU_STEP > 1.4 and not default.consistent[~good].any()
+    np.testing.assert_array_equal(faster.consistent, default.consistent)
+    assert ate_rigid(faster.poses, default.poses) < 0.01
