@@ -43,7 +43,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import RESULTS, machine  # noqa: E402
+from bench.common import RESULTS, cache_entry, machine  # noqa: E402
 from stages.geometry.posegraph import (METHODS, Noise, ate_rigid, chain_odometry, check_closures,  # noqa: E402
                                        relative_to_first, se2)
 
@@ -199,13 +199,6 @@ def closure_rows(log: str, gt: np.ndarray, sources: dict, weak: dict, closure_se
     return rows
 
 
-def _entry(run_dir: Path, stage: str, last_epoch: bool = False) -> Path:
-    entries = [p.parent for p in (run_dir / "cache" / stage).glob("*/manifest.json")]
-    if last_epoch:
-        entries.sort(key=lambda p: json.loads((p / "manifest.json").read_text()).get("epoch") or 0)
-    return entries[-1]
-
-
 def stage_timing(run_dir: Path) -> dict:
     """The consistency stage itself (default config) on a finished run's ingest / calibrate / last merge
     entries: seconds, against the 2,000-frame run of bench/results/scaling.json."""
@@ -216,8 +209,8 @@ def stage_timing(run_dir: Path) -> dict:
     from schemas.config import ConsistencyConfig
     from stages import consistency
 
-    inputs = {"frames": _entry(run_dir, "ingest"), "calibration": _entry(run_dir, "calibrate"),
-              "labels": _entry(run_dir, "merge", last_epoch=True)}
+    inputs = {"frames": cache_entry(run_dir, "ingest"), "calibration": cache_entry(run_dir, "calibrate"),
+              "labels": cache_entry(run_dir, "merge")}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         summary = consistency.main({"consistency": ConsistencyConfig().model_dump()}, inputs, Path(tmp),

@@ -23,11 +23,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from bench.common import machine  # noqa: E402
+from bench.common import cache_entry, ground_truth_poses, machine  # noqa: E402
 
 from stages import consistency  # noqa: E402
 from stages.geometry.posegraph import ate_rigid  # noqa: E402
@@ -36,36 +35,12 @@ from stages.geometry.se3 import planar_pose_error  # noqa: E402
 RESULTS = REPO / "bench" / "results"
 
 
-def cache_entry(run: Path, stage: str) -> Path:
-    """The stage's cache folder of the run's last epoch, the newest of them (a cache can hold entries of
-    earlier settings)."""
-    entries = []
-    for d in (run / "cache" / stage).iterdir():
-        if (d / "manifest.json").is_file():
-            manifest = json.loads((d / "manifest.json").read_text())
-            entries.append((manifest.get("epoch") or 0, manifest["created"], d))
-    return max(entries)[2]
-
-
-def ground_truth(run: Path) -> np.ndarray | None:
-    """(N,4,4) ground-truth poses from the export's frame table, or None."""
-    frames = pq.read_table(run / "export" / "frames.parquet")
-    if "gt_x" not in frames.column_names:
-        return None
-    column = {c: frames.column(c).to_numpy(zero_copy_only=False) for c in ("gt_x", "gt_y", "gt_z", "gt_yaw")}
-    poses = np.tile(np.eye(4), (frames.num_rows, 1, 1))
-    c, s = np.cos(column["gt_yaw"]), np.sin(column["gt_yaw"])
-    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
-    poses[:, :3, 3] = np.stack([column["gt_x"], column["gt_y"], column["gt_z"]], 1)
-    return poses
-
-
 def bench_run(run: Path, vary: str, values: list[float], repeats: int) -> dict:
     cfg = json.loads((cache_entry(run, "consistency") / "manifest.json").read_text())["conf"]["consistency"]
     inputs = {"frames": cache_entry(run, "ingest"), "calibration": cache_entry(run, "calibrate"),
               "labels": cache_entry(run, "merge")}
     graph = consistency.graph_inputs(cfg, inputs)
-    truth = ground_truth(run)
+    truth = ground_truth_poses(run)
     correct = None
     if truth is not None:
         src, dst = graph["src"], graph["dst"]

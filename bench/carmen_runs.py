@@ -20,21 +20,18 @@ sys.path.insert(0, str(ROOT))
 
 
 def run_figures(run: Path) -> dict:
+    from bench.common import ground_truth_poses
     from stages.evaluation.metrics import edge_precision, ground_truth_neighbours, revisit_coverage
     from stages.geometry.se3 import planar_pose_error
 
     frames = pq.read_table(run / "export" / "frames.parquet")
-    positions = np.stack([frames.column(c).to_numpy(zero_copy_only=False) for c in ("gt_x", "gt_y", "gt_z")], 1)
+    poses = ground_truth_poses(run)
+    positions = poses[:, :3, 3]
     runs = frames.column("run").to_numpy() if "run" in frames.column_names else None
     edges = pq.read_table(run / "export" / "edges.parquet")
     ver = edges.filter(pc.equal(edges.column("kind"), "verified"))
     pairs = np.stack([ver.column("src").to_numpy(), ver.column("dst").to_numpy()], axis=1).reshape(-1, 2)
     gt = ground_truth_neighbours(positions, 3.0, 30, runs)
-    yaw = frames.column("gt_yaw").to_numpy(zero_copy_only=False)
-    c, s = np.cos(yaw), np.sin(yaw)
-    poses = np.tile(np.eye(4), (len(yaw), 1, 1))
-    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
-    poses[:, :3, 3] = positions
     rel = np.array(ver.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     t_err, r_err = planar_pose_error(rel, np.linalg.inv(poses[pairs[:, 0]]) @ poses[pairs[:, 1]])
     out = {"run": str(run), "frames": len(positions), "verified_edges": int(len(pairs)),

@@ -94,6 +94,33 @@ def stage_summaries(run_dir: Path, stage: str) -> list[dict]:
     return sorted(rows, key=lambda r: (r["epoch"] or 0))
 
 
+def cache_entry(run_dir: Path, stage: str) -> Path:
+    """The stage's cache folder of the run's last epoch, the newest of them (a cache can hold entries of
+    earlier settings)."""
+    entries = []
+    for manifest in run_dir.glob(f"cache/{stage}/*/manifest.json"):
+        info = json.loads(manifest.read_text())
+        entries.append((info.get("epoch") or 0, info["created"], manifest.parent))
+    return max(entries)[2]
+
+
+def ground_truth_poses(run_dir: Path):
+    """(N,4,4) ground-truth poses of a run's frames (export/frames.parquet gt_x, gt_y, gt_z, gt_yaw), or None
+    when the dataset had none."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    frames = pq.read_table(run_dir / "export" / "frames.parquet")
+    if frames.column("gt_x").null_count == frames.num_rows:
+        return None
+    column = {c: frames.column(c).to_numpy(zero_copy_only=False) for c in ("gt_x", "gt_y", "gt_z", "gt_yaw")}
+    poses = np.tile(np.eye(4), (frames.num_rows, 1, 1))
+    c, s = np.cos(column["gt_yaw"]), np.sin(column["gt_yaw"])
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
+    poses[:, :3, 3] = np.stack([column["gt_x"], column["gt_y"], column["gt_z"]], 1)
+    return poses
+
+
 def save(name: str, data: dict) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"
