@@ -14,7 +14,10 @@ unscorable (the check could not score the pair), pairs/s of the pair checks (per
 the pipeline does once per frame at ingest / calibrate, is timed apart as prep_s). The corrected poses are
 a SLAM system's output and glitch in places (csail: one frame's heading 11-20 degrees off, the scans
 fitting the matched poses far better); doubtful_ground_truth finds such frames from the scans alone, and
-the *_trusted pose figures leave out the pairs that touch them.
+the *_trusted pose figures leave out the pairs that touch them. The correlative check also measures, per
+pair, the view the two submaps share at the corrected pose (shared_view): a true pair that shares less than
+a false pair fits at its found pose can only be matched somewhere wrong, which bounds the ROC AUC any check
+can reach on the log (view_figures).
 
 Checks:
   icp       today's check as verify runs it: ingest's verification cloud (verify_voxel 0.75 m, normals),
@@ -396,6 +399,30 @@ def _value(res: dict, key: str) -> float:
     return res[key]
 
 
+def shared_view(state, poses: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """(P,) share of b's submap points within inlier_distance of a's submap at the corrected relative pose,
+    after point-to-line ICP from it (kept when it fits better and stays within 1 m / 5 degrees: the corrected
+    poses are themselves off by up to a metre in places). What any scan matcher could find the two submaps to
+    share: a 180-degree scanner that comes back the other way across an open square sees the other half of
+    it, and then there is nothing to match."""
+    from stages.geometry import correlative as co
+
+    p = state["p"]
+    inlier_level = float(np.exp(-0.5 * (p.inlier_distance / p.sigma) ** 2))
+    out = np.zeros(len(pairs))
+    for k, (a, b) in enumerate(pairs.tolist()):
+        fld, src = _corr_field(state, a), _corr_query(state, b).points
+        if fld.size < p.min_points or len(src) < p.min_points:
+            continue
+        gt = co.to_3x3(np.linalg.inv(poses[a]) @ poses[b])
+        refined = co.icp_point_to_line(src, fld, gt, p.inlier_distance, p.icp_iterations)
+        step = np.linalg.inv(gt) @ refined
+        near = np.hypot(*step[:2, 2]) <= 1.0 and abs(np.degrees(np.arctan2(step[1, 0], step[0, 0]))) <= 5.0
+        candidates = np.stack([gt, refined]) if near else gt[None]
+        out[k] = float((co._field_values(src, fld, candidates, p) >= inlier_level).mean(axis=1).max())
+    return out
+
+
 def _corr_chunk(args) -> list[dict]:
     """Pairs (a, b): b's scan searched against a's submap (mirror: b's scan mirrored, the null)."""
     from stages.geometry import correlative as co
@@ -453,6 +480,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     t0 = time.perf_counter()
     res = _run_chunks(_corr_chunk, state, flagged, workers)
     check_s = time.perf_counter() - t0
+    view = shared_view(state, poses, pairs)  # every pair: the true ones matter, the false ones come free
     rng = np.random.default_rng(SEED + 1)
     n = len(points)
     if null == "mirror":  # as calibrate: half temporal neighbours, half far in time, the query mirrored
@@ -509,7 +537,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
             reasons[key] = reasons.get(key, 0) + 1
     return {"score": score, "ok": ok, "accepted": accepted, "transform": transform, "transform_matched": matched,
             "prep_s": prep_s, "check_s": check_s, "polish_s": polish_s, "reasons": reasons, "null": null,
-            "threshold": round(threshold, 4), **extra,
+            "threshold": round(threshold, 4), **extra, "shared_view": view,
+            "inlier_share": np.array([r["score"] if r["ok"] else 0.0 for r in res]),
             "null_quantiles": np.round(np.quantile(null_scores, [0.5, 0.9, 0.99, 1.0]), 4).tolist(),
             "links_ok": round(float(state["link_ok"].mean()), 4),
             "settings": {**state["derived"], "radius": radius, "max_frames": max_frames, "link_min": link_min,
@@ -519,6 +548,29 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
 
 CHECKS = {"icp": check_icp, "icp_fine": lambda *a, **k: check_icp(*a, derived=True, **k),
           "correlative": check_correlative}
+
+
+def view_figures(res: dict, poses: np.ndarray, pairs: np.ndarray, label: np.ndarray, kind: np.ndarray) -> dict:
+    """How many true pairs share no view (shared_view: at the corrected pose their submaps share fewer points
+    than half the random false pairs fit at the pose the check found for them), by heading difference; the
+    ROC AUC on the true pairs that do share a view; and the best AUC a check could reach if every such pair
+    outscored every false pair and the others scored like false pairs (they can only fit somewhere wrong)."""
+    view, false = res["shared_view"], kind == "false"
+    floor = float(np.median(res["inlier_share"][false]))
+    blind = label & (view < floor)
+    yaw = _yaw(poses)
+    heading = np.degrees(np.abs(np.arctan2(np.sin(yaw[pairs[:, 1]] - yaw[pairs[:, 0]]),
+                                           np.cos(yaw[pairs[:, 1]] - yaw[pairs[:, 0]]))))
+    bins = np.minimum((heading / (180.0 / HEADING_BINS)).astype(int), HEADING_BINS - 1)
+    seen = (label & ~blind) | false
+    share = float(blind.sum() / label.sum())
+    return {"shared_view_floor": round(floor, 4), "true_no_shared_view": round(share, 4),
+            "true_no_shared_view_by_heading": [round(float(blind[label & (bins == b)].mean()), 3)
+                                               if (label & (bins == b)).any() else None for b in range(HEADING_BINS)],
+            "true_shared_view_median": round(float(np.median(view[label])), 4),
+            "roc_auc_shared_view": round(roc_auc(res["score"][seen], label[seen]), 4),
+            "true_accepted_shared_view": round(float(res["accepted"][label & ~blind].mean()), 4),
+            "roc_auc_bound": round(1.0 - 0.5 * share, 4)}
 
 
 def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict:
@@ -557,6 +609,8 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
         row["accepted_true_within_1m_matched"] = round(float((t_m[acc_true] <= 1.0).mean()), 4) if acc_true.any() else None
         row["accepted_true_within_1m"] = round(float((t_err[acc_true] <= 1.0).mean()), 4) if acc_true.any() else None
         row["polish_ms_per_pair"] = round(1000 * res["polish_s"] / max(1, int(res["accepted"].sum())), 1)
+    if "shared_view" in res:
+        row.update(view_figures(res, poses, pairs, label, kind))
     for key in ("null", "threshold", "threshold_likelihood", "null_quantiles", "null_quantiles_likelihood", "links_ok"):
         if key in res:
             row[key] = res[key]
