@@ -53,10 +53,11 @@ def open_plan(dataset_dir: Path, conf: PipelineConfig):
 
     # absolute: dask workers elsewhere read frames by path
     spec = open_dataset(Path(dataset_dir).resolve(), conf.ingest.topic, conf.ingest.odom_topic)
-    spec, thinned = thin_dataset(spec, conf.ingest.min_spacing, conf.ingest.min_interval)
+    spec, thinned = thin_dataset(spec, conf.ingest.min_spacing, conf.ingest.min_interval, conf.ingest.min_turn)
     if thinned:
-        log.info("%s: %d of %d frames kept (ingest.min_spacing = %g m, ingest.min_interval = %g s)", spec.root,
-                 len(spec.frames), len(spec.frames) + thinned, conf.ingest.min_spacing, conf.ingest.min_interval)
+        log.info("%s: %d of %d frames kept (ingest.min_spacing = %g m, ingest.min_turn = %g degrees, "
+                 "ingest.min_interval = %g s)", spec.root, len(spec.frames), len(spec.frames) + thinned,
+                 conf.ingest.min_spacing, conf.ingest.min_turn, conf.ingest.min_interval)
     n_frames, has_poses = dataset_summary(spec)
     check_config(conf, n_frames, has_poses, spec.root, spec.modality)
     return spec, build_plan(conf, input_manifest(spec), spec.modality, has_poses)
