@@ -1,7 +1,8 @@
 """Verified-graph figures of finished runs on the CARMEN logs: precision of verified edges at 1 m (and 3 m),
 i.e. the two frames lie within 1 m; pose precision, i.e. the edge's relative pose is within 1 m (and within
 0.3 m / 3 degrees) of the corrected poses'; revisit coverage as evaluate computes it (ground-truth
-neighbours within evaluate.radius = 3 m, |i - j| > 30).
+neighbours within evaluate.radius = 3 m, |i - j| > 30); the ATE of export/poses_odometry.txt and
+export/poses_optimized.txt against the corrected poses (rigid alignment, no scale; issue 15).
 
   .venv/bin/python bench/carmen_runs.py RUN_DIR [RUN_DIR ...]
 """
@@ -22,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 def run_figures(run: Path) -> dict:
     from bench.common import ground_truth_poses
     from stages.evaluation.metrics import edge_precision, ground_truth_neighbours, revisit_coverage
+    from stages.geometry.posegraph import ate_rigid
     from stages.geometry.se3 import planar_pose_error
 
     frames = pq.read_table(run / "export" / "frames.parquet")
@@ -46,7 +48,19 @@ def run_figures(run: Path) -> dict:
         out["precision_1m_consistent"] = edge_precision(pairs[keep], positions, 1.0)["precision"]
         out["pose_within_1m_consistent"] = float((t_err[keep] <= 1.0).mean()) if keep.any() else None
         out["revisit_coverage_consistent"] = revisit_coverage(pairs[keep], *gt)
+    for name in ("odometry", "optimized"):
+        path = run / "export" / f"poses_{name}.txt"
+        if path.is_file():
+            out[f"ate_{name}"] = round(ate_rigid(read_kitti(path), poses), 3)
     return out
+
+
+def read_kitti(path: Path) -> np.ndarray:
+    """(N, 4, 4) poses of a KITTI trajectory file (12 numbers a line)."""
+    rows = np.loadtxt(path, ndmin=2).reshape(-1, 3, 4)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3] = rows
+    return poses
 
 
 if __name__ == "__main__":

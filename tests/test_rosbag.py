@@ -340,3 +340,18 @@ def test_thinning_by_distance_time_and_run():
     assert spacing.thin_indices(runs, None, pos, 0.9, 0.25).tolist() == [0, 1, 2, 8, 9, 10, 13]
     spans = spacing.window_spans(pos, runs, 2)
     assert spans[0] == 2 and np.isnan(spans[9]) and spans[10] == pytest.approx(0.4)
+
+
+def test_thinning_keeps_turns_on_the_spot():
+    # 1 m steps, then a turn on the spot at x = 2 in 20-degree steps, then 1 m on
+    x = np.array([0, 1, 2, 2, 2, 2, 2, 3], dtype=float)
+    yaw = np.radians([0, 0, 0, 20, 40, 60, 80, 80])
+    pos = np.stack([x, 0 * x, 0 * x], axis=1)
+    rot = np.tile(np.eye(3), (len(x), 1, 1))
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    runs = np.zeros(len(x), dtype=int)
+    assert spacing.thin_indices(runs, None, pos, 0.9, 0).tolist() == [0, 1, 2, 7]
+    assert spacing.thin_indices(runs, None, pos, 0.9, 0, rot, 30.0).tolist() == [0, 1, 2, 4, 6, 7]
+    assert spacing.thin_indices(runs, None, pos, 0.9, 0, rot, 0.0).tolist() == [0, 1, 2, 7]  # 0 = off
+    assert spacing.thin_indices(runs, None, pos, 0, 0, rot, 30.0).tolist() == list(range(8))  # no distance thinning
+    assert spacing.turn_degrees(rot[2], rot[5]) == pytest.approx(60.0)

@@ -104,20 +104,27 @@ def carmen_bag(shared_data, tmp_path_factory) -> Path:
 def test_thinning_by_odometry_and_topic_in_the_key(carmen_bag):
     from pipeline.job import open_plan
     from pipeline.runner import compute_keys
-    from stages.io.spacing import thin_indices
+    from stages.io.spacing import thin_indices, turn_degrees
 
     def plan(**ingest_keys):
         conf = PipelineConfig.model_validate({"ingest": ingest_keys})
         return open_plan(carmen_bag if "topic" not in ingest_keys else carmen_bag.with_name("fhw-two.bag"), conf)
 
     full, _ = plan(min_spacing=0.0)
-    thinned, _ = plan()  # default min_spacing = 0.5 m
-    want = thin_indices(np.zeros(len(full.frames)), full.timestamps, full.odometry[:, :3, 3], 0.5, 0.0)
+    thinned, _ = plan()  # the defaults: ingest.min_spacing, ingest.min_turn
+    ing = PipelineConfig().ingest
+    want = thin_indices(np.zeros(len(full.frames)), full.timestamps, full.odometry[:, :3, 3], ing.min_spacing, 0.0,
+                        full.odometry[:, :3, :3], ing.min_turn)
     assert 0 < len(thinned.frames) == len(want) < len(full.frames)
     assert [r.source for r in thinned.frames] == [full.frames[i].source for i in want]
     assert np.array_equal(thinned.odometry, full.odometry[want]) and thinned.poses is None
     steps = np.linalg.norm(np.diff(thinned.odometry[:, :2, 3], axis=0), axis=1)
-    assert steps.min() >= 0.5
+    turns = [turn_degrees(a, b) for a, b in zip(thinned.odometry[:-1, :3, :3], thinned.odometry[1:, :3, :3])]
+    assert ((steps >= ing.min_spacing) | (np.array(turns) >= ing.min_turn)).all()
+    by_distance, _ = plan(min_turn=0.0)
+    assert len(by_distance.frames) <= len(thinned.frames)
+    steps = np.linalg.norm(np.diff(by_distance.odometry[:, :2, 3], axis=0), axis=1)
+    assert steps.min() >= ing.min_spacing
     _, nodes_a = plan(topic="/scan")
     _, nodes_b = plan(topic="/scan_front")
     assert compute_keys(nodes_a)["ingest"] != compute_keys(nodes_b)["ingest"]
@@ -154,8 +161,9 @@ def test_whole_run_on_a_real_laser_log_bag(carmen_bag, tmp_path):
     from stages.io.bagstream import open_log
     from stages.io.spacing import thin_indices
 
-    odo = open_log(carmen_bag).odometry[:, :3, 3]
-    kept = thin_indices(np.zeros(len(odo)), None, odo, 0.5, 0.0)  # the default min_spacing
+    odo = open_log(carmen_bag).odometry
+    ing = PipelineConfig().ingest  # the default thinning
+    kept = thin_indices(np.zeros(len(odo)), None, odo[:, :3, 3], ing.min_spacing, 0.0, odo[:, :3, :3], ing.min_turn)
     assert len(kept) < 160 and sources == [f"fhw.bag#/scan#{k}" for k in kept]
     assert frames["gt_x"].null_count == len(sources)  # odometry is not ground truth
     odometry = np.load(next((run / "cache" / "ingest").glob("*/odometry.npy")))

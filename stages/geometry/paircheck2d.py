@@ -421,7 +421,7 @@ def mark_long_links(links: pa.Table, max_step: float) -> pa.Table:
     poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     length = np.hypot(poses[:, 0, 3], poses[:, 1, 3]) if len(poses) else np.zeros(0)
     long = ok & (length > max_step)
-    reasons = [f"implausible step ({d:.2f} m > {max_step:.2f} m)" if w else r
+    reasons = [f"implausible step ({d:.3f} m > {max_step:.3f} m)" if w else r
                for r, d, w in zip(links.column("reason").to_pylist(), length.tolist(), long.tolist())]
     return _fail_links(links, long, reasons)
 
