@@ -110,11 +110,11 @@ def main() -> None:
         chosen = [r for r in sp["rows"] if r["min_spacing_m"] in (0.0, 0.5, 1.0)]
         parts.append(f"### Frame spacing on real trajectories (window of {sp['window']} frames, "
                      "`python bench/bench_spacing.py`)\n" + machine_line(sp) + "\n\n" + table(
-                         ["trajectory", "min_spacing m", "frames kept", "standing share", "median step m",
-                          "median window m", "p90 window m", "windows < 1 m"],
-                         [[r["trajectory"], r["min_spacing_m"], f"{r['kept']} / {r['frames']}", r["standing_share"],
-                           r["median_step_m"], r["median_window_m"], r["p90_window_m"], r["windows_under_1m"]]
-                          for r in chosen]))
+                         ["trajectory", "min_spacing m", "min_turn deg", "frames kept", "standing share",
+                          "median step m", "median window m", "p90 window m", "windows < 1 m", "steps > 45 deg"],
+                         [[r["trajectory"], r["min_spacing_m"], r.get("min_turn_deg", 0.0), f"{r['kept']} / {r['frames']}",
+                           r["standing_share"], r["median_step_m"], r["median_window_m"], r["p90_window_m"],
+                           r["windows_under_1m"], r.get("steps_over_45deg", "-")] for r in chosen]))
     if (p := load("profile")):
         parts.append(f"### Profile of a full run (N = {p['frames']}, cProfile, {p['workers']} worker: serial cost, "
                      "`python bench/profile_run.py`)\n" + machine_line(p) + "\n\n" + table(

@@ -40,9 +40,10 @@ class IngestConfig(Section):
                                "odometry (never ground truth), before anything else reads it; 0 = off; a dataset "
                                "without odometry: no effect")
     min_turn: float = Field(
-        0.0, ge=0, le=180, description="degrees; a frame closer than min_spacing is kept all the same when the "
-                                       "odometry turned this much since the last kept one (a robot turning on "
-                                       "the spot); 0 = off")
+        20.0, ge=0, le=180, description="degrees; a frame closer than min_spacing is kept all the same when the "
+                                        "odometry turned this much since the last kept one (a robot turning on "
+                                        "the spot: two 180-degree scans 90 degrees apart share half their view); "
+                                        "0 = off (README: frames kept at turns)")
     min_interval: float = Field(
         0.0, ge=0, description="seconds; a frame is kept only this long after the last kept one; 0 = off")
     on_bad_frame: Literal["error", "skip"] = Field(
