@@ -33,7 +33,7 @@ SECTION_INTRO = {
               "0.5 m removes every standing frame of the KITTI 00/05 and CARMEN trajectories and keeps the "
               "median 5-frame window at 4.4-5.3 m, near the simulator's 1 m spacing the defaults were set on; "
               "see `bench/bench_spacing.py`; `min_turn` = 20 degrees keeps the frames of a turn on the spot that "
-              "distance alone drops, which the chained 2D registrations need: on the CARMEN logs their ATE "
+              "distance alone drops, which the chained 2D registrations need: on the three indoor CARMEN logs their ATE "
               "fell from 25-40 m to 2.4-8 m), network inputs (points per cloud, panorama size) "
               "and verification data (downsampled clouds with normals and Scan Contexts for LiDAR, ORB "
               "keypoints for panoramas). A change reruns the whole pipeline, except for `chunk_frames`.",
