@@ -25,6 +25,7 @@ def run_figures(run: Path) -> dict:
     from stages.evaluation.metrics import edge_precision, ground_truth_neighbours, revisit_coverage
     from stages.geometry.posegraph import ate_rigid
     from stages.geometry.se3 import planar_pose_error
+    from stages.io.textfiles import read_pose_file
 
     frames = pq.read_table(run / "export" / "frames.parquet")
     poses = ground_truth_poses(run)
@@ -51,16 +52,8 @@ def run_figures(run: Path) -> dict:
     for name in ("odometry", "optimized"):
         path = run / "export" / f"poses_{name}.txt"
         if path.is_file():
-            out[f"ate_{name}"] = round(ate_rigid(read_kitti(path), poses), 3)
+            out[f"ate_{name}"] = round(ate_rigid(read_pose_file(path), poses), 3)
     return out
-
-
-def read_kitti(path: Path) -> np.ndarray:
-    """(N, 4, 4) poses of a KITTI trajectory file (12 numbers a line)."""
-    rows = np.loadtxt(path, ndmin=2).reshape(-1, 3, 4)
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    poses[:, :3] = rows
-    return poses
 
 
 if __name__ == "__main__":
