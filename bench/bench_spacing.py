@@ -14,7 +14,6 @@ quarters of their view; min_turn keeps the frames of a turn on the spot that min
 """
 from __future__ import annotations
 
-import gzip
 import json
 import sys
 from pathlib import Path
@@ -43,18 +42,11 @@ def kitti_positions(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def carmen_positions(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Corrected laser positions, timestamps and orientations of a CARMEN log's FLASER lines."""
-    pos, ts, yaw = [], [], []
-    for line in gzip.open(path, "rt"):
-        tok = line.split()
-        if tok and tok[0] == "FLASER":
-            n = int(tok[1])
-            pos.append([float(tok[n + 2]), float(tok[n + 3]), 0.0])
-            yaw.append(float(tok[n + 4]))
-            ts.append(float(tok[n + 8]))
-    c, s = np.cos(yaw), np.sin(yaw)
-    rot = np.tile(np.eye(3), (len(yaw), 1, 1))
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, -s, s, c
-    return np.asarray(pos), np.asarray(ts), rot
+    from stages.io.carmen import _parse_carmen_log
+
+    scans = _parse_carmen_log(path)  # (points, corrected pose, odometry pose, timestamp) per FLASER line
+    poses = np.stack([pose for _, pose, _, _ in scans])
+    return poses[:, :3, 3], np.array([stamp for *_, stamp in scans]), poses[:, :3, :3]
 
 
 def measure(name: str, pos: np.ndarray, ts: np.ndarray, rot: np.ndarray) -> list[dict]:
