@@ -68,9 +68,19 @@ def _yaw(poses: np.ndarray) -> np.ndarray:
     return np.arctan2(poses[:, 1, 0], poses[:, 0, 0])
 
 
+def heading_difference(yaw: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Degrees (0-180) between the headings of frames a and b."""
+    return np.degrees(np.abs(np.arctan2(np.sin(yaw[b] - yaw[a]), np.cos(yaw[b] - yaw[a]))))
+
+
+def heading_bin(heading_deg: np.ndarray) -> np.ndarray:
+    """The HEADING_BINS bin (0-30, ..., 150-180 degrees) of each heading difference."""
+    return np.minimum((heading_deg / (180.0 / HEADING_BINS)).astype(int), HEADING_BINS - 1)
+
+
 def _stratified(pool: np.ndarray, heading_deg: np.ndarray, count: int, rng) -> np.ndarray:
     """Up to `count` rows of pool, as evenly over the heading bins as the pool allows."""
-    bins = np.minimum((heading_deg / (180.0 / HEADING_BINS)).astype(int), HEADING_BINS - 1)
+    bins = heading_bin(heading_deg)
     members = [rng.permutation(np.flatnonzero(bins == b)) for b in range(HEADING_BINS)]
     chosen, quota = [], count
     while quota > 0 and any(len(m) for m in members):
@@ -92,7 +102,7 @@ def make_pairs(poses: np.ndarray, seed: int = SEED, count: int = PAIRS_PER_SET) 
     n = len(poses)
     a, b = np.triu_indices(n, k=1)
     dist = np.linalg.norm(xy[a] - xy[b], axis=1)
-    heading = np.degrees(np.abs(np.arctan2(np.sin(yaw[b] - yaw[a]), np.cos(yaw[b] - yaw[a]))))
+    heading = heading_difference(yaw, a, b)
     pool_t = np.flatnonzero((dist <= TRUE_MAX_M) & (b - a > MIN_GAP_FRAMES))
     pool_f = np.flatnonzero(dist >= FALSE_MIN_M)
     t = _stratified(pool_t, heading[pool_t], count, rng)
@@ -408,7 +418,6 @@ def shared_view(state, poses: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     from stages.geometry import correlative as co
 
     p = state["p"]
-    inlier_level = float(np.exp(-0.5 * (p.inlier_distance / p.sigma) ** 2))
     out = np.zeros(len(pairs))
     for k, (a, b) in enumerate(pairs.tolist()):
         fld, src = _corr_field(state, a), _corr_query(state, b).points
@@ -419,7 +428,7 @@ def shared_view(state, poses: np.ndarray, pairs: np.ndarray) -> np.ndarray:
         step = np.linalg.inv(gt) @ refined
         near = np.hypot(*step[:2, 2]) <= 1.0 and abs(np.degrees(np.arctan2(step[1, 0], step[0, 0]))) <= 5.0
         candidates = np.stack([gt, refined]) if near else gt[None]
-        out[k] = float((co._field_values(src, fld, candidates, p) >= inlier_level).mean(axis=1).max())
+        out[k] = float((co._field_values(src, fld, candidates, p) >= p.inlier_likelihood).mean(axis=1).max())
     return out
 
 
@@ -558,10 +567,7 @@ def view_figures(res: dict, poses: np.ndarray, pairs: np.ndarray, label: np.ndar
     view, false = res["shared_view"], kind == "false"
     floor = float(np.median(res["inlier_share"][false]))
     blind = label & (view < floor)
-    yaw = _yaw(poses)
-    heading = np.degrees(np.abs(np.arctan2(np.sin(yaw[pairs[:, 1]] - yaw[pairs[:, 0]]),
-                                           np.cos(yaw[pairs[:, 1]] - yaw[pairs[:, 0]]))))
-    bins = np.minimum((heading / (180.0 / HEADING_BINS)).astype(int), HEADING_BINS - 1)
+    bins = heading_bin(heading_difference(_yaw(poses), pairs[:, 0], pairs[:, 1]))
     seen = (label & ~blind) | false
     share = float(blind.sum() / label.sum())
     return {"shared_view_floor": round(floor, 4), "true_no_shared_view": round(share, 4),

@@ -52,6 +52,11 @@ class MatchParams:
         return self.reach + self.window + (2 ** self.levels + 2) * self.resolution
 
     @property
+    def inlier_likelihood(self) -> float:
+        """The field's likelihood at inlier_distance from the map: a point scoring at least this is an inlier."""
+        return math.exp(-0.5 * (self.inlier_distance / self.sigma) ** 2)
+
+    @property
     def cells(self) -> int:
         return int(math.ceil(2 * self.half_extent / self.resolution))
 
@@ -304,9 +309,8 @@ def match(query: Query, fld: Field, p: MatchParams) -> dict:
     values = _field_values(src, fld, np.stack([seed, pose]), p)
     if values[1].mean() < values[0].mean():
         pose, values = seed, values[:1]
-    inlier_level = math.exp(-0.5 * (p.inlier_distance / p.sigma) ** 2)
     vals = values[-1]
-    return {"ok": True, "reason": "", "score": float((vals >= inlier_level).mean()), "likelihood": float(vals.mean()),
+    return {"ok": True, "reason": "", "score": float((vals >= p.inlier_likelihood).mean()), "likelihood": float(vals.mean()),
             "second_likelihood": second, "pose": pose, "yaw": float(math.atan2(pose[1, 0], pose[0, 0]))}
 
 
