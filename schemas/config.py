@@ -276,6 +276,15 @@ class VerifyConfig(Section):
                                "lie best on each other's lines, then point-to-line ICP at one voxel; kept when it fits "
                                "better (the search works at the likelihood field's width, which leaves poses 1-2 m "
                                "off along paths and corridors: freiburg-campus, README)")
+    slide_window: float = Field(20.0, ge=0, description="metres; 2D laser: every accepted pair is searched again "
+                                "over +- this, at headings within 5 degrees of its pose's, and rejected when a pose "
+                                "farther than search_window from the other frame fits better by slide_margin: a "
+                                "pair slid along a path or a corridor whose right pose lies beyond the search "
+                                "(freiburg-campus: 12 closures 2-29 m apart, README); 0 (or up to search_window) "
+                                "= off")
+    slide_margin: float = Field(0.05, ge=0, description="slide_window: mean likelihood by which the pose beyond "
+                                "the search window must fit better (CARMEN: the wrong pairs gain 0.06-0.2, right "
+                                "ones at most 0.043)")
     prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "

@@ -10,17 +10,18 @@ import pyarrow.parquet as pq
 
 from stages.geometry.paircheck import FrameStore, best_per_frame, pairs_array, run_sharded
 from stages.geometry.paircheck2d import (PlanarStore, failure_warning, null_rule, polish_poses, reason_counts,
-                                         uses_correlative, with_relative_poses)
+                                         slide_check, uses_correlative, with_relative_poses)
 from stages.geometry.se3 import planar_pose_error
 
-VERSION = 9  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+VERSION = 10  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
 # 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
 # earlier epochs' accepted pairs compete for the closest pair of a frame; 6: 3D LiDAR pairs registered against the
 # earlier frame's local submap, and those that pass against the later frame's too; 7: ICP's settle step solved from
 # its correspondences (one open3d call less per check); 8: 2D laser pairs the propagation predicts accepted by
 # their agreement with the predicted pose (verify.prior_check); 9: accepted 2D laser pairs' poses polished at one
-# voxel's precision (verify.polish_poses)
+# voxel's precision (verify.polish_poses); 10: accepted 2D laser pairs that fit better beyond the search window
+# rejected (verify.slide_window)
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -132,6 +133,27 @@ def _polish_accepted(store: PlanarStore, table: pa.Table, pairs: np.ndarray, pos
             int((shift[rows] > 0.1).sum()))
 
 
+SLID = "fits better beyond the search window (a stretch of path or corridor that repeats)"
+
+
+def _reject_slid(store: PlanarStore, table: pa.Table, pairs: np.ndarray, accepted: np.ndarray, why: np.ndarray,
+                 window: float, margin: float, search_window: float, executor) -> tuple[pa.Table, np.ndarray, int]:
+    """Accepted 2D pairs searched again over +- window (paircheck2d.slide_check) and rejected (why = SLID) when a
+    pose farther than search_window fits better by margin; columns slide_gain and slide_distance (nan for
+    pairs not accepted). Returns (table, accepted, pairs rejected)."""
+    rows = np.flatnonzero(accepted)
+    poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    gain, distance = slide_check(store, pairs[rows], poses[rows], window, executor)
+    columns = {name: np.full(len(accepted), np.nan, dtype=np.float32) for name in ("slide_gain", "slide_distance")}
+    columns["slide_gain"][rows], columns["slide_distance"][rows] = gain, distance
+    slid = np.zeros(len(accepted), dtype=bool)
+    slid[rows] = (distance > search_window) & (gain > margin)
+    why[slid] = SLID
+    for name, values in columns.items():
+        table = table.append_column(name, pa.array(values))
+    return table, accepted & ~slid, int(slid.sum())
+
+
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg = conf["verify"]
     store = FrameStore(inputs["frames"])
@@ -195,6 +217,10 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         if planar and cfg["polish_poses"]:
             table, polished = _polish_accepted(checker, table, np.stack([src, dst], axis=1), poses, accepted,
                                                env.executor)
+        if planar and cfg["slide_window"] > cfg["search_window"]:
+            table, accepted, slid = _reject_slid(checker, table, np.stack([src, dst], axis=1), accepted, why,
+                                                 cfg["slide_window"], cfg["slide_margin"], cfg["search_window"],
+                                                 env.executor)
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
     fill = (reasons == "") & (why != "")
     reasons[fill] = why[fill]
@@ -218,5 +244,6 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         env.log.warning(warning)
     return {"pairs": len(src), "accepted": int(accepted.sum()), "matcher": "correlative" if planar else "default",
             **({"poses_polished": polished} if planar and cfg["polish_poses"] else {}),
+            **({"rejected_slid": slid} if planar and cfg["slide_window"] > cfg["search_window"] else {}),
             "unscorable": counts, "frames_unverifiable": int(len(touched) - len(scored)),
             "pairs_per_s": None if env.elapsed() == 0 else round(len(src) / env.elapsed(), 1)}

@@ -263,6 +263,11 @@ def test_the_step_prior_decides_along_a_corridor_and_nowhere_else(world):
     assert summary["link_step_prior"] == pytest.approx([1.0, 0.0]) and summary["links_moved_by_step_prior"] == 5
     off, _ = apply_step_prior(store, _links_table(rel, np.ones(25, bool), margin), weight=0.0)
     assert off.column("relative_pose").to_pylist() == _links_table(rel, np.ones(25, bool)).column("relative_pose").to_pylist()
+    # the step limit holds for the refinement too: a link it would carry beyond max_step keeps its searched pose
+    capped, summary = apply_step_prior(store, _links_table(rel, np.ones(25, bool), margin), weight=1.0, max_step=0.5)
+    poses = np.array(capped.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
+    np.testing.assert_allclose(poses[20:, :2, 3], 0.0, atol=1e-9)
+    assert summary["links_kept_against_step_prior"] == 25
     # where the walls fix the pose the prior moves nothing: the building's true links stay where they are
     _, poses_w, scans = world
     scans = scans[:25]
@@ -306,6 +311,45 @@ def test_polish_slides_a_pose_along_a_corridor_back_onto_its_door_frames():
     polished = co.polish(query_xy, fld, off, p)
     assert abs(polished[0, 2] - 0.4) < 0.2 * p.inlier_distance < abs(off[0, 2] - 0.4)
     assert abs(co.polish(query_xy, fld, truth, p)[0, 2] - 0.4) < 0.2 * p.inlier_distance
+
+
+def _corridor_view(x: float, walls: np.ndarray) -> np.ndarray:
+    """What the submap of a robot passing (x, 0) along a corridor holds, in its frame: scans both ways from
+    every half metre within 3 m."""
+    views = []
+    for step in np.arange(-3.0, 3.01, 0.5):
+        for yaw in (0.0, math.pi):
+            points = scan_points(ray_cast(x + step, 0.0, yaw, walls, beams=361, max_range=12.0))[:, :2]
+            views.append(points * (1.0 if yaw == 0.0 else -1.0) + [step, 0.0])
+    return voxelise_xy(np.concatenate(views), 0.1)
+
+
+def test_a_pair_slid_along_a_corridor_fits_better_beyond_the_search_window():
+    # the same path seen from 6 m apart: the search within +- 2.5 m can only slide one view onto the
+    # other to a lesser fit, and the wider search near its heading finds the pose 6 m away, which fits better; a
+    # pair 0.4 m apart keeps its pose (the wider search finds the same one)
+    from schemas.config import VerifyConfig
+    from stages.geometry.paircheck2d import slide_check
+
+    rng = np.random.default_rng(3)
+    walls = []  # each side: stretches 1-3 m long set back 1.2-2.2 m from the axis (a path between buildings)
+    for side in (-1.0, 1.0):
+        ends = np.r_[-30.0, np.cumsum(rng.uniform(1.0, 3.0, 30)) - 30.0]
+        walls += [(a, side * d, b, side * d) for a, b, d in zip(ends[:-1], ends[1:], rng.uniform(1.2, 2.2, 30))]
+    walls = np.asarray(walls)
+    views = [_corridor_view(x, walls) for x in (0.0, 0.4, 6.0)]
+    ranges = [ray_cast(x, 0.0, 0.0, walls, beams=361, max_range=12.0) for x in (0.0, 0.4, 6.0)]
+    p = _params(ranges)
+    fld = co.likelihood_field(views[0], p)
+    found = [co.match(co.prepare_query(v, p), fld, p) for v in views[1:]]
+    assert abs(found[0]["pose"][0, 2] - 0.4) < p.inlier_distance
+    assert np.abs(found[1]["pose"][:2, 2]).max() <= p.window + 2 * p.resolution  # slid within the window
+    store = SimpleNamespace(frame=views.__getitem__, params=p)
+    defaults = VerifyConfig()
+    gain, distance = slide_check(store, np.array([[0, 1], [0, 2]]),
+                                 np.stack([co.to_4x4(f["pose"]) for f in found]), defaults.slide_window)
+    assert abs(distance[1] - 6.0) < p.inlier_distance and gain[1] > defaults.slide_margin
+    assert distance[0] <= defaults.search_window or gain[0] <= defaults.slide_margin
 
 
 def test_too_few_points_is_a_reason_not_a_crash(world):
@@ -396,6 +440,11 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     assert pose_ok[is_true & accepted].all()
     assert (table.threshold.values == table.threshold.values[0]).all()  # one threshold per sequence
     assert not table.accepted_by_prior.any()  # no candidate carries a predicted pose
+    # every pair that passed was searched again over verify.slide_window; those that fit better beyond the
+    # search window are rejected and say so
+    slid = table.reason.values == verify.SLID
+    assert (table.slide_gain.notna().values == (accepted | slid)).all() and out["rejected_slid"] == slid.sum()
+    assert (table.slide_gain.values[slid] > conf["verify"]["slide_margin"]).all()
 
     # verify.prior_check: the same pairs with the pose a propagation would predict (the true one for the
     # revisits, 0.4 m off it; for the far pairs the pose of one of the revisits: a wrong prediction)

@@ -12,7 +12,8 @@ mean likelihood at the best search result of another pose (second_likelihood: ho
 elsewhere, high in corridors and symmetric rooms).
 
 polish refines an accepted pose at one voxel's precision where the field's width leaves a plateau (a slide
-along the weakest direction, then ICP at one voxel).
+along the weakest direction, then ICP at one voxel); search_near_heading searches a wider window at headings
+near an accepted pose's (does the scan fit better farther away than the window admits?).
 
 Vectorised: one numpy gather per level over all (rotation, translation, point) triples; no per-point loops.
 Poses are 3x3 SE(2) matrices mapping query points into the map's frame.
@@ -171,7 +172,7 @@ def _second_mode(rot: np.ndarray, tx: np.ndarray, ty: np.ndarray, score: np.ndar
 
 
 def _search(query: Query, fld: Field, p: MatchParams):
-    """(rotation index, tx, ty cells, level-0 score) of the best candidates, best first, and the best
+    """(rotation index into query.base, tx, ty cells, level-0 score) of the best candidates and the best
     candidate of another pose (_second_mode)."""
     n, top = p.cells, 2 ** p.levels
     last = int(round(2 * p.window / p.resolution))  # translation cells 0..last
@@ -312,6 +313,29 @@ def match(query: Query, fld: Field, p: MatchParams) -> dict:
     vals = values[-1]
     return {"ok": True, "reason": "", "score": float((vals >= p.inlier_likelihood).mean()), "likelihood": float(vals.mean()),
             "second_likelihood": second, "pose": pose, "yaw": float(math.atan2(pose[1, 0], pose[0, 0]))}
+
+
+def mean_likelihood(points_xy: np.ndarray, fld: Field, poses: np.ndarray, p: MatchParams) -> np.ndarray:
+    """(K,) mean finest-level likelihood of the points under each of the poses (K, 3, 3)."""
+    return _field_values(np.asarray(points_xy, dtype=np.float64), fld, np.asarray(poses, dtype=np.float64), p).mean(axis=1)
+
+
+def search_near_heading(query: Query, fld: Field, yaw: float, p: MatchParams, turn_deg: float
+                        ) -> tuple[float, np.ndarray]:
+    """(mean likelihood, 3x3 pose) of the best pose of the query over p's window at the headings within
+    turn_deg of yaw, refined by ICP as in match; query and fld are prepared with the same p."""
+    if len(query.points) < p.min_points or fld.size < p.min_points:
+        return 0.0, np.eye(3)
+    turn = np.abs((p.thetas - yaw + math.pi) % (2 * math.pi) - math.pi)
+    headings = np.flatnonzero(turn <= math.radians(turn_deg) + 1e-9)
+    rot, tx, ty, _, _ = _search(Query(points=query.points, base=query.base[headings]), fld, p)
+    seeds = _seeds(headings[np.asarray(rot)], np.asarray(tx), np.asarray(ty), p)
+    src = query.points
+    seed = seeds[int(np.argmax(mean_likelihood(src, fld, seeds, p)))]
+    refined = icp_point_to_line(_subsample(src, 256), fld, seed, p.inlier_distance, p.icp_iterations)
+    values = mean_likelihood(src, fld, np.stack([seed, refined]), p)
+    best = int(np.argmax(values))
+    return float(values[best]), (seed, refined)[best]
 
 
 def weakest_direction(src: np.ndarray, fld: Field, pose: np.ndarray, distance: float) -> np.ndarray | None:

@@ -15,6 +15,7 @@ Task dicts follow paircheck's FrameStore.tasks, so run_sharded shards, resumes a
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -212,7 +213,10 @@ def with_relative_poses(table: pa.Table, poses: np.ndarray) -> pa.Table:
     return table
 
 
-POLISH_CHUNK = 200  # accepted pairs per executor task
+POLISH_CHUNK = 200  # accepted pairs per executor task (polish, slide check)
+# The slide check searches the accepted pose's heading +- this: a pair slid along a path or a corridor is turned
+# by 0-0.7 degrees from the pose that fits it better (freiburg-campus).
+SLIDE_TURN_DEG = 5.0
 
 
 def polish_chunk(task: dict) -> list[list[float]]:
@@ -227,21 +231,60 @@ def polish_chunk(task: dict) -> list[list[float]]:
     return out
 
 
-def polish_poses(store: PlanarStore, pairs: np.ndarray, poses: np.ndarray, executor=None) -> np.ndarray:
-    """(K, 4, 4) the relative poses of accepted pairs (K, 2) polished against the store's frames (submaps in
-    verify), in chunks of POLISH_CHUNK on the executor."""
+def slide_chunk(task: dict) -> list[list[float]]:
+    """Executor task: per pair (a, b) and its pose, [mean likelihood of b's points at the pose, the best one over
+    the task's (wide) window at headings within SLIDE_TURN_DEG of the pose's, that pose's distance from a]."""
+    p = co.MatchParams(**task["match"])
+    fields, out = {}, []
+    for (a, b), pose in zip(task["pairs"], task["poses"]):
+        if a not in fields:
+            fields = {a: co.likelihood_field(task["frames"][a], p)}  # wide grids are large: one at a time
+        query, pose = co.prepare_query(task["frames"][b], p), co.to_3x3(pose)
+        here = float(co.mean_likelihood(query.points, fields[a], pose[None], p)[0])
+        best, found = co.search_near_heading(query, fields[a], math.atan2(pose[1, 0], pose[0, 0]), p, SLIDE_TURN_DEG)
+        out.append([here, best, float(np.hypot(*found[:2, 2]))])
+    return out
+
+
+def _map_accepted(chunk_fn, store: PlanarStore, pairs: np.ndarray, poses: np.ndarray, params: co.MatchParams,
+                  executor=None) -> tuple[np.ndarray, list]:
+    """chunk_fn over the accepted pairs (K, 2) and their poses (K, 4, 4) in tasks of POLISH_CHUNK pairs, sorted
+    by frame a so that a task reuses a's field. Returns (order, the results in that order)."""
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    order = np.argsort(pairs[:, 0], kind="stable")  # a chunk reuses the field of each frame a
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    order = np.argsort(pairs[:, 0], kind="stable")
     tasks = []
     for lo in range(0, len(order), POLISH_CHUNK):
         rows = order[lo:lo + POLISH_CHUNK]
         chunk = pairs[rows]
         tasks.append({"pairs": chunk.tolist(), "poses": poses[rows].reshape(-1, 16).tolist(),
-                      "frames": {int(i): store.frame(int(i)) for i in np.unique(chunk)}, "match": store.params.__dict__})
-    done = executor.map(polish_chunk, tasks) if executor is not None else map(polish_chunk, tasks)
+                      "frames": {int(i): store.frame(int(i)) for i in np.unique(chunk)}, "match": params.__dict__})
+    done = executor.map(chunk_fn, tasks) if executor is not None else map(chunk_fn, tasks)
+    return order, [row for chunk in done for row in chunk]
+
+
+def polish_poses(store: PlanarStore, pairs: np.ndarray, poses: np.ndarray, executor=None) -> np.ndarray:
+    """(K, 4, 4) the relative poses of accepted pairs (K, 2) polished against the store's frames (submaps in
+    verify)."""
+    order, done = _map_accepted(polish_chunk, store, pairs, poses, store.params, executor)
     out = np.array(poses, dtype=np.float64, copy=True).reshape(-1, 4, 4)
-    out[order] = np.array([pose for chunk in done for pose in chunk], dtype=np.float64).reshape(-1, 4, 4)
+    out[order] = np.array(done, dtype=np.float64).reshape(-1, 4, 4)
     return out
+
+
+def slide_check(store: PlanarStore, pairs: np.ndarray, poses: np.ndarray, window: float, executor=None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Accepted pairs (K, 2) searched again over +- window metres near their poses' headings (slide_chunk):
+    (gain, distance), each (K,): how much more the best pose of that search fits than the pair's pose (mean
+    likelihood), and how far from frame a it puts b. A pair slid along a path or corridor that fits better
+    beyond the search window shows a stretch that repeats, not one place."""
+    if len(pairs) == 0:
+        return np.zeros(0), np.zeros(0)
+    params = co.MatchParams(**{**store.params.__dict__, "window": float(window)})
+    order, done = _map_accepted(slide_chunk, store, pairs, poses, params, executor)
+    found = np.empty((len(order), 3))
+    found[order] = np.asarray(done, dtype=np.float64).reshape(-1, 3)
+    return found[:, 1] - found[:, 0], found[:, 2]
 
 
 def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str = "mirror") -> np.ndarray:
@@ -363,8 +406,8 @@ def typical_step(links: pa.Table) -> np.ndarray | None:
 
 def refine_links_chunk(task: dict) -> list[tuple[list[float], bool]]:
     """Executor task: each link (k, 4x4 pose) refined by ICP of scan k+1 against scan k with the step prior.
-    Returns [(4x4 pose flattened, True where the refined pose fit the scans too much worse and the link
-    kept its pose)]."""
+    Returns [(4x4 pose flattened, True where the refined pose fit the scans too much worse, or moved farther
+    than the task's max_step, and the link kept its pose)]."""
     p = co.MatchParams(**task["match"])
     out = []
     for k, pose in zip(task["src"], task["poses"]):
@@ -375,19 +418,23 @@ def refine_links_chunk(task: dict) -> list[tuple[list[float], bool]]:
                                        LINK_STEP_ICP_ITERATIONS, np.asarray(task["step"]), task["weight"])
         reach = float(np.linalg.norm(task["scans"][k], axis=1).max()) if len(task["scans"][k]) else 0.0
         before, after = co.line_fit(query, fld, np.stack([planar, refined]), p.inlier_distance, reach)
-        refused = bool(before - after > LINK_STEP_MAX_FIT_DROP)
+        # ICP can slide a link along a path past any plausible step, the prior notwithstanding (freiburg-campus:
+        # a 1.07 m link, 0.12 m off the corrected poses, refined to 2.31 m): the step limit holds for it too
+        too_long = float(np.hypot(*refined[:2, 2])) > task["max_step"]
+        refused = bool(before - after > LINK_STEP_MAX_FIT_DROP or too_long)
         out.append((co.to_4x4(planar if refused else refined).reshape(16).tolist(), refused))
     return out
 
 
-def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executor=None) -> tuple[pa.Table, dict]:
+def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executor=None,
+                     max_step: float = float("inf")) -> tuple[pa.Table, dict]:
     """Every link that holds, refined again by ICP with a prior toward the sequence's typical step.
 
     In a corridor whose ends lie out of range two consecutive scans fit at every shift along it, and the
     search ended near no motion at all: on aces 40 of the 313 links were more than 0.3 m or 3 degrees off the
     corrected poses, most of them about 1 m short along a corridor. A link whose scan lies on the previous
     one's lines worse by more than LINK_STEP_MAX_FIT_DROP at the refined pose keeps its own (the robot stood
-    still). Returns (links, summary)."""
+    still), and so does one refined to a step longer than max_step metres. Returns (links, summary)."""
     step = typical_step(links) if weight > 0 else None
     if step is None:
         return links, {"link_step_prior": None}
@@ -400,6 +447,7 @@ def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executo
         chunk = rows[lo:lo + LINK_STEP_CHUNK]
         ks = [int(src[r]) for r in chunk]
         tasks.append({"src": ks, "poses": [poses[r] for r in chunk], "step": step.tolist(), "weight": float(weight),
+                      "max_step": float(max_step),
                       "scans": {j: store.scan(j) for k in ks for j in (k, k + 1)}, "match": store.params.__dict__})
     refined = executor.map(refine_links_chunk, tasks) if executor is not None else map(refine_links_chunk, tasks)
     moved, refused = [], 0
@@ -431,14 +479,15 @@ def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: 
     """The consecutive-scan links as the submaps and the odometry use them: weak and ambiguous ones fail
     (mark_weak_links), so do those longer than LINK_MAX_STEP_RATIO typical steps (mark_long_links), the
     failures are tried again against submaps (repair_links, when repair), and every link that holds is
-    refined with the step prior (apply_step_prior, weight step_prior). Returns (links, summary)."""
+    refined with the step prior (apply_step_prior, weight step_prior, within the same step limit). Returns (links,
+    summary)."""
     links = mark_weak_links(links)
     step = typical_step(links)
     max_step = float("inf") if step is None else LINK_MAX_STEP_RATIO * float(np.hypot(*step))
     if np.isfinite(max_step):
         links = mark_long_links(links, max_step)
     links, repaired = repair_links(store, links, max_step) if repair else (links, 0)
-    links, summary = apply_step_prior(store, links, step_prior, executor)
+    links, summary = apply_step_prior(store, links, step_prior, executor, max_step)
     return links, {"links_repaired": repaired, "link_max_step": round(max_step, 3) if np.isfinite(max_step) else None,
                    **summary}
 
