@@ -280,8 +280,8 @@ class VerifyConfig(Section):
                                 "over +- this, at headings within 5 degrees of its pose's, and rejected when a pose "
                                 "farther than search_window from the other frame fits better by slide_margin: a "
                                 "pair slid along a path or a corridor whose right pose lies beyond the search "
-                                "(freiburg-campus: 12 closures 2-29 m apart, README); 0 (or up to search_window) "
-                                "= off")
+                                "(freiburg-campus: 11 closures 5-22 m apart in a run, all wrong, README); 0 (or up "
+                                "to search_window) = off")
     slide_margin: float = Field(0.05, ge=0, description="slide_window: mean likelihood by which the pose beyond "
                                 "the search window must fit better (CARMEN: the wrong pairs gain 0.06-0.2, right "
                                 "ones at most 0.043)")

@@ -138,9 +138,9 @@ SLID = "fits better beyond the search window (a stretch of path or corridor that
 
 def _reject_slid(store: PlanarStore, table: pa.Table, pairs: np.ndarray, accepted: np.ndarray, why: np.ndarray,
                  window: float, margin: float, search_window: float, executor) -> tuple[pa.Table, np.ndarray, int]:
-    """Accepted 2D pairs searched again over +- window (paircheck2d.slide_check) and rejected (why = SLID) when a
-    pose farther than search_window fits better by margin; columns slide_gain and slide_distance (nan for
-    pairs not accepted). Returns (table, accepted, pairs rejected)."""
+    """Accepted 2D pairs searched again over +- window (paircheck2d.slide_check) and rejected when a pose farther
+    than search_window fits better by margin (their why set to SLID, in place); columns slide_gain and
+    slide_distance (nan for pairs not accepted). Returns (table, accepted, pairs rejected)."""
     rows = np.flatnonzero(accepted)
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     gain, distance = slide_check(store, pairs[rows], poses[rows], window, executor)
