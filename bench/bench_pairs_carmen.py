@@ -529,23 +529,28 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                  "null_quantiles_likelihood": np.round(np.quantile(null_lik, [0.5, 0.9, 0.99, 1.0]), 4).tolist()}
     matched = np.stack([r["transform"] for r in res])
     transform = matched.copy()
-    t0 = time.perf_counter()
+    t0, polish_s, polished = time.perf_counter(), 0.0, 0
     if defaults.polish_poses and query == "submap" and not symmetric:  # as verify: submap against submap
         from types import SimpleNamespace
 
-        from stages.geometry.paircheck2d import polish_poses
+        from stages.geometry.paircheck2d import polish_poses, slide_check
 
         rows = np.flatnonzero(accepted)
         store = SimpleNamespace(frame=lambda i: _corr_submap(state, i), params=state["p"])
         transform[rows] = polish_poses(store, pairs[rows], transform[rows])
-    polish_s = time.perf_counter() - t0
+        polish_s, polished = time.perf_counter() - t0, len(rows)
+        if defaults.slide_window > state["p"].window:  # as verify: a pair that fits better beyond the window fails
+            gain, distance = slide_check(store, pairs[rows], transform[rows], defaults.slide_window)
+            slid = (distance > state["p"].window) & (gain > defaults.slide_margin)
+            accepted[rows[slid]] = False
+            extra["rejected_slid"] = int(slid.sum())
     reasons = {}
     for r in res:
         if not r["ok"]:
             key = r["reason"].split(" (")[0]
             reasons[key] = reasons.get(key, 0) + 1
     return {"score": score, "ok": ok, "accepted": accepted, "transform": transform, "transform_matched": matched,
-            "prep_s": prep_s, "check_s": check_s, "polish_s": polish_s, "reasons": reasons, "null": null,
+            "prep_s": prep_s, "check_s": check_s, "polish_s": polish_s, "polished": polished, "reasons": reasons, "null": null,
             "threshold": round(threshold, 4), **extra, "shared_view": view,
             "inlier_share": np.array([r["score"] if r["ok"] else 0.0 for r in res]),
             "null_quantiles": np.round(np.quantile(null_scores, [0.5, 0.9, 0.99, 1.0]), 4).tolist(),
@@ -608,13 +613,15 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
         "pairs_per_s": round(len(pairs) / res["check_s"], 1), "prep_s": round(res["prep_s"], 2),
         "workers": workers, "unscorable_reasons": res.get("reasons", {}), "settings": res.get("settings", {}),
     }
+    if "rejected_slid" in res:  # verify.slide_window
+        row["rejected_slid"] = res["rejected_slid"]
     if "transform_matched" in res:  # before verify.polish_poses
         t_m, r_m = pose_errors(poses, pairs, res["transform_matched"])
         matched_ok = (t_m <= POSE_OK_M) & (r_m <= POSE_OK_DEG)
         row["accepted_true_pose_ok_matched"] = round(float(matched_ok[acc_true].mean()), 4) if acc_true.any() else None
         row["accepted_true_within_1m_matched"] = round(float((t_m[acc_true] <= 1.0).mean()), 4) if acc_true.any() else None
         row["accepted_true_within_1m"] = round(float((t_err[acc_true] <= 1.0).mean()), 4) if acc_true.any() else None
-        row["polish_ms_per_pair"] = round(1000 * res["polish_s"] / max(1, int(res["accepted"].sum())), 1)
+        row["polish_ms_per_pair"] = round(1000 * res["polish_s"] / max(1, res.get("polished", 0)), 1)
     if "shared_view" in res:
         row.update(view_figures(res, poses, pairs, label, kind))
     for key in ("null", "threshold", "threshold_likelihood", "null_quantiles", "null_quantiles_likelihood", "links_ok"):
