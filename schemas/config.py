@@ -244,10 +244,13 @@ class VerifyConfig(Section):
         "false_accept_rate) quantile of an empirical null (verify.null), one threshold per sequence; tfvpr = the "
         "paper's eps_i from temporal neighbours, which turns away revisits from the other lane (README). "
         "Panorama checks use verify.panorama_threshold")
-    null: Literal["mirror", "far"] = Field(
+    null: Literal["mirror", "far", "mirror-far"] = Field(
         "mirror", description="threshold_rule = null: mirror = submaps (2D) or scans (LiDAR) against mirror images "
-        "of others (no rigid motion explains them; misses aliasing between look-alike rooms); far = frames far apart in time as "
-        "they are (holds the scene's aliasing, but also its true revisits, which raise the threshold)")
+        "of others, half of them temporal neighbours, half far apart in time (no rigid motion explains them; misses "
+        "aliasing between look-alike rooms); mirror-far = only the far half (a lower 2D threshold: far more "
+        "closures on corridor buildings, and more wrong ones for the consistency stage to reject; aces coverage "
+        "23 -> 83 %, freiburg-campus verified edges 99.6 -> 89.6 % right, README); far = frames far apart in time "
+        "as they are (holds the scene's aliasing, but also its true revisits, which raise the threshold)")
     false_accept_rate: float = Field(0.002, gt=0, lt=1, description="threshold_rule = null: share of null pairs "
                                      "allowed to pass (measured on CARMEN logs, bench/bench_pairs_carmen.py); "
                                      "2D laser: the null's empirical quantile; LiDAR: the quantile of a normal "

@@ -164,12 +164,12 @@ def lidar_null_threshold(store: FrameStore, frames_dir: Path, cfg: dict, out: Pa
     Temporal neighbours score like the same place seen from the same lane, so the paper's eps_i turned
     away most revisits from the other lane or heading (reverse:700: 27 % of the true candidates passed).
     The null scores pairs that no rigid motion explains, with the same check: verify.null = mirror pairs
-    frames (half temporal neighbours, half far apart) with the mirror image of the second; far pairs frames
-    far apart in time as they are (the sequence's true revisits raise it)."""
+    frames (half temporal neighbours, half far apart) with the mirror image of the second, mirror-far only
+    the far ones; far pairs frames far apart in time as they are (the sequence's true revisits raise it)."""
     runs = pq.read_table(frames_dir / "frames.parquet", columns=["run"]).column("run").to_numpy()
     kind = cfg["null"]
     pairs = null_pairs(runs, NULL_NEAR_WINDOW, int(cfg["null_pairs"]), NULL_SEED, kind)
-    checker = store.mirrored() if kind == "mirror" else store
+    checker = store.mirrored() if kind.startswith("mirror") else store
     null = run_sharded(checker, pairs, cfg, out / "shards_null", env.executor, env.progress, f"null pairs ({kind})")
     ok = null.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     scores = np.where(ok, null.column("score").to_numpy(zero_copy_only=False), 0.0).astype(np.float32)

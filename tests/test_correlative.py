@@ -362,6 +362,8 @@ def test_null_pairs_and_threshold():
     runs = np.zeros(100, np.int64)
     far = null_pairs(runs, 5, 50, seed=1, kind="far")
     assert len(far) == 50 and np.all(far[:, 1] - far[:, 0] > 10)
+    mirror_far = null_pairs(runs, 5, 50, seed=1, kind="mirror-far")  # the same far pairs, checked mirrored
+    np.testing.assert_array_equal(mirror_far, far)
     mirror = null_pairs(runs, 5, 50, seed=1, kind="mirror")
     gaps = mirror[:, 1] - mirror[:, 0]
     assert len(mirror) == 50 and (gaps <= 5).sum() == 25 and np.all((gaps <= 5) | (gaps > 10))

@@ -291,8 +291,9 @@ def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str =
     """Pairs for the empirical null, no ground truth needed.
 
     mirror: half temporal neighbours (the same place: only the mirror image makes them a non-match), half
-    frames more than 2 windows apart, checked against a mirror image; far: frames more than 2 windows apart
-    as they are (the scene's own aliasing, but also the sequence's true revisits)."""
+    frames more than 2 windows apart, checked against a mirror image; mirror-far: only frames more than 2
+    windows apart, against a mirror image; far: frames more than 2 windows apart as they are (the scene's own
+    aliasing, but also the sequence's true revisits)."""
     rng = np.random.default_rng(seed)
     n = len(runs)
     if n < 2:
@@ -300,7 +301,7 @@ def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str =
     a = rng.integers(0, n, 2 * count)
     far_b = rng.integers(0, n, 2 * count)
     far = np.stack([a, far_b], 1)[np.abs(far_b - a) > 2 * window]
-    if kind == "far":
+    if kind in ("far", "mirror-far"):
         return np.sort(far[:count], axis=1).astype(np.int64)
     near_b = np.clip(a + rng.integers(1, window + 1, 2 * count), 0, n - 1)
     near = np.stack([a, near_b], 1)[(near_b != a) & (runs[near_b] == runs[a])]
@@ -555,7 +556,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     summary = write_submaps(store, links, float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]),
                             out)
     kind = verify_cfg["null"]
-    submaps = PlanarStore(frames_dir, verify_cfg, out).using("submap", mirror=kind == "mirror")
+    submaps = PlanarStore(frames_dir, verify_cfg, out).using("submap", mirror=kind.startswith("mirror"))
     pairs = null_pairs(runs, NULL_NEAR_WINDOW, int(verify_cfg["planar_null_pairs"]), NULL_SEED, kind)
     null = run_sharded(submaps, pairs, verify_cfg, out / "shards_null", executor, progress, f"null pairs ({kind})")
     null_ok = null.column("ok").to_numpy(zero_copy_only=False)
