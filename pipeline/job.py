@@ -134,6 +134,9 @@ class _Runtime:
 
     def resolve(self) -> str:
         if self.device is None:
+            # Ctrl-C during torch's import ends the process in a C++ terminate (pybind11 error_already_set,
+            # status -6 instead of 130: seen in tests/test_reliability's Ctrl-C test), as during open3d's
+            import_deferring_ctrl_c("torch")
             import torch
 
             if self.modality == "lidar":  # after torch, as before any stage imports it
