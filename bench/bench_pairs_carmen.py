@@ -540,8 +540,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
         transform[rows] = polish_poses(store, pairs[rows], transform[rows])
         polish_s, polished = time.perf_counter() - t0, len(rows)
         if defaults.slide_window > state["p"].window:  # as verify: a pair that fits better beyond the window fails
-            gain, distance = slide_check(store, pairs[rows], transform[rows], defaults.slide_window)
-            slid = (distance > state["p"].window) & (gain > defaults.slide_margin)
+            slid, _, _ = slide_check(store, pairs[rows], transform[rows], defaults.slide_window, defaults.slide_margin)
             accepted[rows[slid]] = False
             extra["rejected_slid"] = int(slid.sum())
     reasons = {}

@@ -120,34 +120,34 @@ def accept_panorama_pairs(src: np.ndarray, dst: np.ndarray, ok: np.ndarray, scor
 
 
 def _polish_accepted(store: PlanarStore, table: pa.Table, pairs: np.ndarray, poses: np.ndarray,
-                     accepted: np.ndarray, executor) -> tuple[pa.Table, int]:
+                     accepted: np.ndarray, executor) -> tuple[pa.Table, np.ndarray, int]:
     """The accepted 2D pairs' relative poses polished at one voxel's precision (paircheck2d.polish_poses);
-    column polish_shift = metres each moved (nan for pairs not accepted). Returns (table, pairs moved > 0.1 m)."""
+    column polish_shift = metres each moved (nan for pairs not accepted). Returns (table, the poses after it,
+    pairs moved > 0.1 m)."""
     rows = np.flatnonzero(accepted)
     poses = poses.copy()
     polished = polish_poses(store, pairs[rows], poses[rows], executor)
     shift = np.full(len(poses), np.nan, dtype=np.float32)
     shift[rows] = np.linalg.norm(polished[:, :2, 3] - poses[rows, :2, 3], axis=1)
     poses[rows] = polished
-    return (with_relative_poses(table, poses).append_column("polish_shift", pa.array(shift)),
+    return (with_relative_poses(table, poses).append_column("polish_shift", pa.array(shift)), poses,
             int((shift[rows] > 0.1).sum()))
 
 
 SLID = "fits better beyond the search window (a stretch of path or corridor that repeats)"
 
 
-def _reject_slid(store: PlanarStore, table: pa.Table, pairs: np.ndarray, accepted: np.ndarray, why: np.ndarray,
-                 window: float, margin: float, search_window: float, executor) -> tuple[pa.Table, np.ndarray, int]:
-    """Accepted 2D pairs searched again over +- window (paircheck2d.slide_check) and rejected when a pose farther
-    than search_window fits better by margin (their why set to SLID, in place); columns slide_gain and
+def _reject_slid(store: PlanarStore, table: pa.Table, pairs: np.ndarray, poses: np.ndarray, accepted: np.ndarray,
+                 why: np.ndarray, window: float, margin: float, executor) -> tuple[pa.Table, np.ndarray, int]:
+    """Accepted 2D pairs searched again over +- window (paircheck2d.slide_check) and rejected when a pose beyond
+    the search window fits better by margin (their why set to SLID, in place); columns slide_gain and
     slide_distance (nan for pairs not accepted). Returns (table, accepted, pairs rejected)."""
     rows = np.flatnonzero(accepted)
-    poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    gain, distance = slide_check(store, pairs[rows], poses[rows], window, executor)
+    slid_rows, gain, distance = slide_check(store, pairs[rows], poses[rows], window, margin, executor)
     columns = {name: np.full(len(accepted), np.nan, dtype=np.float32) for name in ("slide_gain", "slide_distance")}
     columns["slide_gain"][rows], columns["slide_distance"][rows] = gain, distance
     slid = np.zeros(len(accepted), dtype=bool)
-    slid[rows] = (distance > search_window) & (gain > margin)
+    slid[rows] = slid_rows
     why[slid] = SLID
     for name, values in columns.items():
         table = table.append_column(name, pa.array(values))
@@ -162,6 +162,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     src = candidates.column("src").to_numpy()
     dst = candidates.column("dst").to_numpy()
     planar = uses_correlative(store.meta, cfg)  # 2D laser: submap against submap, threshold from the null
+    slide = planar and cfg["slide_window"] > cfg["search_window"]  # verify.slide_window on
     if planar:
         checker = PlanarStore(inputs["frames"], cfg, inputs["calibration"]).using("submap")
     elif store.modality == "lidar" and cfg["threshold_rule"] == "null" and cfg["lidar_submap_radius"] > 0:
@@ -215,12 +216,11 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             why[by_prior] = ""
         table = table.append_column("accepted_by_prior", pa.array(by_prior))
         if planar and cfg["polish_poses"]:
-            table, polished = _polish_accepted(checker, table, np.stack([src, dst], axis=1), poses, accepted,
-                                               env.executor)
-        if planar and cfg["slide_window"] > cfg["search_window"]:
-            table, accepted, slid = _reject_slid(checker, table, np.stack([src, dst], axis=1), accepted, why,
-                                                 cfg["slide_window"], cfg["slide_margin"], cfg["search_window"],
-                                                 env.executor)
+            table, poses, polished = _polish_accepted(checker, table, np.stack([src, dst], axis=1), poses, accepted,
+                                                      env.executor)
+        if slide:
+            table, accepted, slid = _reject_slid(checker, table, np.stack([src, dst], axis=1), poses, accepted, why,
+                                                 cfg["slide_window"], cfg["slide_margin"], env.executor)
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
     fill = (reasons == "") & (why != "")
     reasons[fill] = why[fill]
@@ -244,6 +244,6 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         env.log.warning(warning)
     return {"pairs": len(src), "accepted": int(accepted.sum()), "matcher": "correlative" if planar else "default",
             **({"poses_polished": polished} if planar and cfg["polish_poses"] else {}),
-            **({"rejected_slid": slid} if planar and cfg["slide_window"] > cfg["search_window"] else {}),
+            **({"rejected_slid": slid} if slide else {}),
             "unscorable": counts, "frames_unverifiable": int(len(touched) - len(scored)),
             "pairs_per_s": None if env.elapsed() == 0 else round(len(src) / env.elapsed(), 1)}

@@ -346,10 +346,12 @@ def test_a_pair_slid_along_a_corridor_fits_better_beyond_the_search_window():
     assert np.abs(found[1]["pose"][:2, 2]).max() <= p.window + 2 * p.resolution  # slid within the window
     store = SimpleNamespace(frame=views.__getitem__, params=p)
     defaults = VerifyConfig()
-    gain, distance = slide_check(store, np.array([[0, 1], [0, 2]]),
-                                 np.stack([co.to_4x4(f["pose"]) for f in found]), defaults.slide_window)
+    slid, gain, distance = slide_check(store, np.array([[0, 1], [0, 2]]),
+                                       np.stack([co.to_4x4(f["pose"]) for f in found]), defaults.slide_window,
+                                       defaults.slide_margin)
     assert abs(distance[1] - 6.0) < p.inlier_distance and gain[1] > defaults.slide_margin
     assert distance[0] <= defaults.search_window or gain[0] <= defaults.slide_margin
+    assert slid.tolist() == [False, True]
 
 
 def test_too_few_points_is_a_reason_not_a_crash(world):

@@ -272,19 +272,20 @@ def polish_poses(store: PlanarStore, pairs: np.ndarray, poses: np.ndarray, execu
     return out
 
 
-def slide_check(store: PlanarStore, pairs: np.ndarray, poses: np.ndarray, window: float, executor=None
-                ) -> tuple[np.ndarray, np.ndarray]:
+def slide_check(store: PlanarStore, pairs: np.ndarray, poses: np.ndarray, window: float, margin: float,
+                executor=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Accepted pairs (K, 2) searched again over +- window metres near their poses' headings (slide_chunk):
-    (gain, distance), each (K,): how much more the best pose of that search fits than the pair's pose (mean
-    likelihood), and how far from frame a it puts b. A pair slid along a path or corridor that fits better
-    beyond the search window shows a stretch that repeats, not one place."""
+    (slid, gain, distance), each (K,): how much more the best pose of that search fits than the pair's pose
+    (mean likelihood), how far from frame a it puts b, and whether that is beyond the store's search window
+    with a gain over margin. Such a pair is a stretch of path or corridor that repeats, not one place."""
     if len(pairs) == 0:
-        return np.zeros(0), np.zeros(0)
+        return np.zeros(0, dtype=bool), np.zeros(0), np.zeros(0)
     params = co.MatchParams(**{**store.params.__dict__, "window": float(window)})
     order, done = _map_accepted(slide_chunk, store, pairs, poses, params, executor)
     found = np.empty((len(order), 3))
     found[order] = np.asarray(done, dtype=np.float64).reshape(-1, 3)
-    return found[:, 1] - found[:, 0], found[:, 2]
+    gain, distance = found[:, 1] - found[:, 0], found[:, 2]
+    return (distance > store.params.window) & (gain > margin), gain, distance
 
 
 def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str = "mirror") -> np.ndarray:
