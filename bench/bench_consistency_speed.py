@@ -1,6 +1,7 @@
 """Bench: the consistency check's time and verdicts against one of its settings, on finished runs: GNC's
-graduation factor (posegraph.GNC_MU_STEP, --vary mu_step) or the chi-square inlier bound
-(consistency.probability, --vary probability).
+graduation factor (posegraph.GNC_MU_STEP, --vary mu_step), the chi-square inlier bound
+(consistency.probability, --vary probability) or the least-squares solve in time order besides the one from
+GNC's end (posegraph._chronological, --vary chronological --values 0 1).
 
 For each run folder given, the consistency stage's inputs are read from the run's cache (the last epoch's
 merged decisions, its odometry) and the check is run with each value in --values, in turn, --repeats
@@ -13,6 +14,8 @@ optimised trajectory's ATE.
   .venv/bin/python bench/bench_consistency_speed.py RUN [RUN ...] [--vary mu_step --values 1.4 2.0] [--out FILE]
   .venv/bin/python bench/bench_consistency_speed.py RUN [RUN ...] --vary probability --values 0.99 0.95 \
       --out bench/results/consistency_probability.json
+  .venv/bin/python bench/bench_consistency_speed.py RUN [RUN ...] --vary chronological --values 0 1 \
+      --out bench/results/consistency_chronological.json
 """
 from __future__ import annotations
 
@@ -56,6 +59,8 @@ def bench_run(run: Path, vary: str, values: list[float], repeats: int) -> dict:
             t0 = time.perf_counter()
             if vary == "mu_step":
                 result = consistency.check(cfg, graph, mu_step=value)
+            elif vary == "chronological":  # 0 = least squares from GNC's end alone, 1 = also in time order
+                result = consistency.check(cfg, graph, chronological=bool(value))
             else:
                 result = consistency.check({**cfg, vary: value}, graph)
             seconds.append(time.perf_counter() - t0)
@@ -80,7 +85,7 @@ def bench_run(run: Path, vary: str, values: list[float], repeats: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("runs", type=Path, nargs="+")
-    parser.add_argument("--vary", choices=("mu_step", "probability"), default="mu_step")
+    parser.add_argument("--vary", choices=("mu_step", "probability", "chronological"), default="mu_step")
     parser.add_argument("--values", type=float, nargs="+", default=[1.4, 2.0])
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", type=Path, default=RESULTS / "consistency_speed.json")

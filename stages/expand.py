@@ -83,7 +83,7 @@ def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, input
     decided ones, the non-negatives and the stretches already joined; those no descriptor proposed are
     labelled "propagated". seed_check (consistency settings): only the closures the robust pose graph keeps
     seed it. Returns the merged (src, dst, proposed_by, predicted pose: 16 numbers or None) and seed counts."""
-    from stages.geometry.posegraph import check_closures, noise_from, odometry_segments
+    from stages.geometry.posegraph import check_with, odometry_segments
     from stages.io.odometry import odometry_of, planar_scans
 
     src, dst, proposed = pairs
@@ -99,9 +99,8 @@ def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, input
     relative = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     seed_src, seed_dst = accepted.column("src").to_numpy(), accepted.column("dst").to_numpy()
     if seed_check is not None:  # a wrong closure would propose its look-alike neighbours as a consistent streak
-        kept = check_closures(odometry, seed_src, seed_dst, relative, noise=noise_from(seed_check),
-                              dof=3 if planar_scans(inputs["frames"]) else 6, method=seed_check["method"],
-                              probability=seed_check["probability"], runs=runs, weak_steps=gaps[1:]).consistent
+        kept = check_with(seed_check, odometry, gaps, runs, seed_src, seed_dst, relative,
+                          dof=3 if planar_scans(inputs["frames"]) else 6)
         seed_src, seed_dst, relative = seed_src[kept], seed_dst[kept], relative[kept]
     seeds = {"propagation_seeds": int(len(seed_src)), "closures_not_seeding": int(accepted.num_rows - len(seed_src))}
     a, b, _, pose = propagated_pairs(odometry, segments, seed_src, seed_dst, relative, cfg["propagation_window"],

@@ -13,7 +13,7 @@ from stages.geometry.paircheck2d import (PlanarStore, failure_warning, null_rule
                                          slide_check, uses_correlative, with_relative_poses)
 from stages.geometry.se3 import planar_pose_error
 
-VERSION = 10  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+VERSION = 11  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
 # 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
 # earlier epochs' accepted pairs compete for the closest pair of a frame; 6: 3D LiDAR pairs registered against the
@@ -21,7 +21,8 @@ VERSION = 10  # 2: 2D laser scans checked by the correlative matcher against sub
 # its correspondences (one open3d call less per check); 8: 2D laser pairs the propagation predicts accepted by
 # their agreement with the predicted pose (verify.prior_check); 9: accepted 2D laser pairs' poses polished at one
 # voxel's precision (verify.polish_poses); 10: accepted 2D laser pairs that fit better beyond the search window
-# rejected (verify.slide_window)
+# rejected (verify.slide_window); 11: 2D laser pairs between the null's threshold and its far half's accepted when the
+# robust pose graph keeps them (verify.weak_pairs)
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -154,6 +155,35 @@ def _reject_slid(store: PlanarStore, table: pa.Table, pairs: np.ndarray, poses: 
     return table, accepted & ~slid, int(slid.sum())
 
 
+WEAK_INCONSISTENT = "below threshold; above the far null's, but not consistent with the motion and the other closures"
+
+
+def confirm_weak(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: np.ndarray, accepted: np.ndarray,
+                 weak: np.ndarray) -> np.ndarray:
+    """(K,) bool: the weak pairs (verify.weak_pairs) the robust pose graph keeps, the graph of the odometry
+    (consistency.odometry) and every closure accepted so far: earlier epochs', this epoch's and the weak ones.
+    A margin that a mirrored corridor reaches cannot tell one corridor from a look-alike; the motion between
+    the closures can."""
+    from stages.geometry.posegraph import check_with
+    from stages.io.odometry import odometry_of
+    from stages.learning.labels import load_labels
+
+    runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
+    odometry, _, gaps = odometry_of(check["odometry"], inputs["frames"], inputs["calibration"], runs,
+                                    check["min_fitness"])
+    _, decisions = load_labels(inputs["labels"])
+    earlier = decisions.filter(decisions.column("accepted"))
+    now = np.flatnonzero(accepted | weak)
+    src = np.r_[earlier.column("src").to_numpy(), pairs[now, 0]].astype(np.int64)
+    dst = np.r_[earlier.column("dst").to_numpy(), pairs[now, 1]].astype(np.int64)
+    relative = np.concatenate([np.array(earlier.column("relative_pose").to_pylist(), np.float64).reshape(-1, 4, 4),
+                               poses[now]])
+    kept = check_with(check, odometry, gaps, runs, src, dst, relative, dof=3)[earlier.num_rows:]
+    confirmed = np.zeros(len(weak), dtype=bool)
+    confirmed[now] = kept
+    return confirmed & weak
+
+
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     cfg = conf["verify"]
     store = FrameStore(inputs["frames"])
@@ -215,12 +245,25 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             accepted = accepted | by_prior
             why[by_prior] = ""
         table = table.append_column("accepted_by_prior", pa.array(by_prior))
+        weak = np.zeros(len(accepted), dtype=bool)
+        if planar and "weak_check" in conf and cfg["weak_pairs"] == "graph" and cfg["threshold_rule"] == "null" \
+                and cfg["null"] == "mirror" and null_rule(cfg) == "margin":
+            limit = json.loads((inputs["calibration"] / "null_thresholds.json").read_text())["margin_far"]
+            weak = ok.astype(bool) & ~accepted & (score >= limit)
+        pairs = np.stack([src, dst], axis=1)
         if planar and cfg["polish_poses"]:
-            table, poses, polished = _polish_accepted(checker, table, np.stack([src, dst], axis=1), poses, accepted,
-                                                      env.executor)
+            table, poses, polished = _polish_accepted(checker, table, pairs, poses, accepted | weak, env.executor)
         if slide:
-            table, accepted, slid = _reject_slid(checker, table, np.stack([src, dst], axis=1), poses, accepted, why,
-                                                 cfg["slide_window"], cfg["slide_margin"], env.executor)
+            table, kept, slid = _reject_slid(checker, table, pairs, poses, accepted | weak, why, cfg["slide_window"],
+                                             cfg["slide_margin"], env.executor)
+            accepted, weak = accepted & kept, weak & kept
+        if weak.any():
+            confirmed = confirm_weak(conf["weak_check"], inputs, pairs, poses, accepted, weak)
+            why[weak & ~confirmed] = WEAK_INCONSISTENT
+            why[confirmed] = ""
+            accepted = accepted | confirmed
+        if planar:
+            table = table.append_column("weak", pa.array(weak))
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
     fill = (reasons == "") & (why != "")
     reasons[fill] = why[fill]
@@ -245,5 +288,6 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     return {"pairs": len(src), "accepted": int(accepted.sum()), "matcher": "correlative" if planar else "default",
             **({"poses_polished": polished} if planar and cfg["polish_poses"] else {}),
             **({"rejected_slid": slid} if slide else {}),
+            **({"weak_pairs": int(weak.sum()), "weak_confirmed": int((weak & accepted).sum())} if planar else {}),
             "unscorable": counts, "frames_unverifiable": int(len(touched) - len(scored)),
             "pairs_per_s": None if env.elapsed() == 0 else round(len(src) / env.elapsed(), 1)}

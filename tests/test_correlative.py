@@ -471,6 +471,47 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     assert with_prior.accepted.values[is_true].mean() > accepted[is_true].mean()
     assert pose_ok[by_prior & is_true].all() and by_prior[~is_true].mean() <= 0.05
 
+    # verify.weak_pairs = graph: pairs between the null's threshold and its far half's are kept only when the
+    # robust pose graph of the odometry and the closures keeps them (the plan passes the consistency settings)
+    from pipeline.plan import SEED_CHECK_KEYS
+    from stages import temporal
+
+    labels, weak_out = tmp_path / "labels", tmp_path / "ver_weak"
+    for d in (labels, weak_out):
+        d.mkdir()
+    env = _env(spec)
+    env.dataset_root = spec.root
+    temporal.main(conf, {"frames": frames}, labels, env)
+    check = {**{k: conf["consistency"][k] for k in SEED_CHECK_KEYS}, "odometry": "registrations", "min_fitness": 0.5}
+    weak_conf = {**conf, "weak_check": check}
+    inputs = {"frames": frames, "candidates": tmp_path, "calibration": cal, "labels": labels}
+    pq.write_table(pa.table({"src": pairs[:, 0], "dst": pairs[:, 1],
+                             "feature_distance": np.zeros(len(pairs), np.float32)}), tmp_path / "candidates.parquet")
+    summary = verify.main(weak_conf, inputs, weak_out, _env())
+    weak_table = pq.read_table(weak_out / "verified.parquet").to_pandas()
+    limits = json.loads((cal / "null_thresholds.json").read_text())
+    assert limits["margin_far"] <= limits["margin"]
+    weak = weak_table.weak.values
+    slid_now = weak_table.reason.values == verify.SLID
+    expected = weak_table.ok.values & (weak_table.margin.values >= limits["margin_far"]) & ~accepted
+    assert (weak == (expected & ~slid_now)).all()
+    assert (weak_table.accepted.values == (accepted | (weak & weak_table.accepted.values))).all()
+    refused = weak & ~weak_table.accepted.values
+    assert (weak_table.reason.values[refused] == verify.WEAK_INCONSISTENT).all()
+    assert 1 <= summary["weak_pairs"] == weak.sum() and summary["weak_confirmed"] == (weak & weak_table.accepted.values).sum()
+    assert pose_ok[weak & weak_table.accepted.values].all()
+    # the pose graph itself: the revisits as weak pairs with their true poses are kept, two of them moved 4 m
+    # along the path (a look-alike stretch) and one turned about are not
+    rows = np.flatnonzero(is_true)
+    true_poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    true_poses[:, :2, :2], true_poses[:, :2, 3] = gt[rows, :2, :2], gt[rows, :2, 2]
+    wrong = np.array([1, 4, 7]) % len(rows)
+    true_poses[wrong[:2], :3, 3] += true_poses[wrong[:2], :3, 0] * 4.0
+    true_poses[wrong[2], :2, :2] *= -1.0
+    confirmed = verify.confirm_weak(check, inputs, pairs[rows], true_poses, np.zeros(len(rows), bool),
+                                    np.ones(len(rows), bool))
+    assert not confirmed[wrong].any() and np.delete(confirmed, wrong).all()
+
 
 def test_real_carmen_scans_get_a_usable_voxel():
     log = CARMEN / "aces-corrected.log.gz"

@@ -193,3 +193,25 @@ def test_gnc_mu_step_changes_speed_not_verdicts(dof):
     assert GNC_MU_STEP > 1.4 and not default.consistent[~good].any()
     np.testing.assert_array_equal(faster.consistent, default.consistent)
     assert ate_rigid(faster.poses, default.poses) < 0.01
+
+
+def test_a_solve_from_a_twisted_start_still_reaches_the_minimum():
+    """Levenberg-Marquardt from a start turned end for end at three frames stops in a local minimum (10.7 m
+    ATE here); the graph solved in time order from the odometry steps (posegraph._chronological) does not
+    depend on the start, and the solution with the lower graph error is kept."""
+    from stages.geometry.posegraph import optimise
+
+    rng = np.random.default_rng(0)
+    gt = loop(n=180, laps=3)
+    odometry = drift(gt, rng, bias=0.02, sigma_t=0.02, sigma_r=0.005)
+    src = np.arange(120)
+    dst = src + 60
+    twisted = odometry.copy()
+    for cut in (45, 100, 150):
+        twisted[cut:] = twisted[cut] @ se2(0, 0, math.pi) @ _inv(twisted[cut]) @ twisted[cut:]
+    poses, _ = optimise(odometry, src, dst, _inv(gt[src]) @ gt[dst], Noise(), robust=False, initial_poses=twisted)
+    assert ate_rigid(poses, gt) < 0.3
+    # without the solve in time order, Levenberg-Marquardt from that start stays in the local minimum
+    stuck, _ = optimise(odometry, src, dst, _inv(gt[src]) @ gt[dst], Noise(), robust=False, initial_poses=twisted,
+                        chronological=False)
+    assert ate_rigid(stuck, gt) > 5.0

@@ -570,6 +570,9 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     rate = float(verify_cfg["false_accept_rate"])
     threshold = null_threshold(scores, rate)
     thresholds = {name: null_threshold(values[name], rate) for name in ("likelihood", "margin")}
+    # the far half alone (frames far apart in time, mirrored): the lower bar of verify.weak_pairs
+    far = np.abs(pairs[:, 1] - pairs[:, 0]) > 2 * NULL_NEAR_WINDOW if len(pairs) else np.zeros(0, dtype=bool)
+    thresholds["margin_far"] = null_threshold(values["margin"][far], rate)
     (out / "null_thresholds.json").write_text(json.dumps(thresholds))
     ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     linked = np.zeros(n, dtype=bool)
@@ -582,6 +585,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
                    null_pairs=int(len(scores)), null_threshold=round(threshold, 4), null_quantiles=quantiles["score"],
                    null_threshold_likelihood=round(thresholds["likelihood"], 4),
                    null_threshold_margin=round(thresholds["margin"], 4),
+                   null_threshold_margin_far=round(thresholds["margin_far"], 4),
                    null_quantiles_likelihood=quantiles["likelihood"], null_quantiles_margin=quantiles["margin"],
                    frames_unlinked=int((~linked).sum()), link_failures=reason_counts(links), **link_summary,
                    sensor_settings=store.meta["sensor_settings"])

@@ -32,6 +32,9 @@ METHODS = ("pcm+gnc", "gnc", "pcm", "none")
 # Levenberg-Marquardt iterations inside each GNC step (GTSAM's default 100): the same verdicts and poses on
 # the CARMEN freiburg campus log (2,008 poses, 756 closures) in a third of the time.
 LM_ITERATIONS = 20
+# frames added per iSAM2 update when the graph is solved in time order (_chronological): one estimate of the
+# batch's last frame per update, not of every frame
+CHRONOLOGICAL_BATCH = 50
 # GNC's control parameter mu grows by this factor per step (GTSAM's default 1.4): the same verdicts on twelve
 # finished runs (CARMEN logs, KITTI, simulated towns; bench/bench_consistency_speed.py) in 50-70 % of the time
 # where it takes over a second (a 4,000-frame town, 24,000 closures: 28 GNC steps at 1.4, 24.1 -> 16.5 s)
@@ -269,10 +272,53 @@ def _sigmas(t: float, r: float, dof: int) -> np.ndarray:
     return np.array([t, t, r]) if dof == 3 else np.array([r, r, r, t, t, t])  # Pose3 tangent: rotation first
 
 
+def _chronological(graph, n: int, steps: np.ndarray, first, dof: int):
+    """graph (frames 0..n-1) solved in time order with iSAM2: each factor enters with the later of its frames,
+    and each new frame starts where the odometry step puts it from the estimate of the frame before, as a
+    SLAM system builds its map. Solved at once from a chain that drifts by tens of metres, Levenberg-Marquardt
+    can stop in a twisted local minimum (freiburg-campus: 32.3 m from the corrected poses at a graph error of
+    14,811, against 2.84 m and 162 from the corrected poses or in time order, README)."""
+    import gtsam
+
+    params = gtsam.ISAM2Params()
+    params.setFactorization("QR")  # Cholesky called the freshly added frames of long chains indeterminate
+    isam = gtsam.ISAM2(params)
+    by_frame = [[] for _ in range(n)]
+    for f in range(graph.size()):
+        by_frame[max(graph.at(f).keys())].append(f)
+    at = "calculateEstimatePose2" if dof == 3 else "calculateEstimatePose3"
+    last = first
+    for start in range(0, n, CHRONOLOGICAL_BATCH):
+        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for i in range(start, min(start + CHRONOLOGICAL_BATCH, n)):
+            last = last if i == 0 else last.compose(_gtsam_pose(steps[i - 1], dof))
+            values.insert(i, last)
+            for f in by_frame[i]:
+                factors.add(graph.at(f))
+        isam.update(factors, values)
+        last = getattr(isam, at)(min(start + CHRONOLOGICAL_BATCH, n) - 1)
+    return isam.calculateEstimate()
+
+
+def _least_squares(graph, initial, steps: np.ndarray, dof: int, chronological: bool = True):
+    """Levenberg-Marquardt from `initial` and (chronological) from the graph solved in time order
+    (_chronological): the solution with the lower graph error."""
+    import gtsam
+
+    n = initial.size()
+    direct = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+    if n < 2 or not chronological:
+        return direct
+    first = initial.atPose2(0) if dof == 3 else initial.atPose3(0)
+    ordered = gtsam.LevenbergMarquardtOptimizer(graph, _chronological(graph, n, steps, first, dof)).optimize()
+    return ordered if graph.error(ordered) < graph.error(direct) else direct
+
+
 def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, noise: Noise, *,
              dof: int = 3, rotation_only: np.ndarray | None = None, probability: float = 0.99,
              runs: np.ndarray | None = None, robust: bool = True, weak_steps: np.ndarray | None = None,
-             initial_poses: np.ndarray | None = None, mu_step: float = GNC_MU_STEP) -> tuple[np.ndarray, np.ndarray]:
+             initial_poses: np.ndarray | None = None, mu_step: float = GNC_MU_STEP, finish: bool = True,
+             chronological: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(optimised poses (N,4,4), per-closure GNC weight (K,)) for odometry + closures.
 
     Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers
@@ -280,7 +326,11 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     noise so that closures place the frames after it: PLANAR_GAP_SIGMA_T / _R in 3-DoF, free in 6-DoF); the
     closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
     chi-square bound at `probability`. robust=False: plain Levenberg-Marquardt, every weight 1.
-    initial_poses: where the solver starts (default: the odometry itself). mu_step: GNC's graduation factor."""
+    initial_poses: where the solver starts (default: the odometry itself). mu_step: GNC's graduation factor.
+    finish: after GNC, solve the odometry and the inlier closures by least squares (_least_squares); False when
+    only the weights are wanted (the poses are then GNC's). chronological: every least-squares solve also
+    starts from the graph solved in time order and keeps the lower error (_least_squares); False = from the
+    given start alone."""
     import gtsam
 
     X = np.asarray(odometry, dtype=np.float64)
@@ -328,7 +378,7 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
         closure_index.append(graph.size())
         graph.add(Between(int(src[c]), int(dst[c]), _gtsam_pose(measured, dof), rot if rot_only[c] else full))
     if k == 0 or not robust:
-        result = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+        result = _least_squares(graph, initial, steps, dof, chronological)
         weights = np.ones(k)
     else:
         lm = gtsam.LevenbergMarquardtParams()
@@ -344,10 +394,13 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
         # GNC's short inner solves decide the inliers but can stop short of the minimum when the odometry
         # starts far off (chained registrations drift tens of metres): finish with plain least squares
         # over the odometry and the inlier closures, from where GNC ended
+        if not finish:
+            return np.stack([_matrix(result.atPose2(i) if dof == 3 else result.atPose3(i), dof) for i in range(n)]), \
+                weights
         inliers = gtsam.NonlinearFactorGraph()
         for f in known + [closure_index[c] for c in np.flatnonzero(weights > 0.5)]:
             inliers.add(graph.at(f))
-        result = gtsam.LevenbergMarquardtOptimizer(inliers, result).optimize()
+        result = _least_squares(inliers, result, steps, dof, chronological)
     poses = np.stack([_matrix(result.atPose2(i) if dof == 3 else result.atPose3(i), dof) for i in range(n)])
     return poses, weights
 
@@ -370,7 +423,8 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
                    noise: Noise = Noise(), dof: int = 3, method: str = "pcm+gnc",
                    rotation_only: np.ndarray | None = None, probability: float = 0.99,
                    runs: np.ndarray | None = None, weak_steps: np.ndarray | None = None,
-                   min_clique: int = 2, mu_step: float = GNC_MU_STEP) -> ConsistencyResult:
+                   min_clique: int = 2, mu_step: float = GNC_MU_STEP, finish: bool = True,
+                   chronological: bool = True) -> ConsistencyResult:
     """Which closures are consistent with the odometry and with each other, and the optimised poses.
 
     method: "pcm+gnc" (PCM's largest consistent set, then GNC over it: a closure must pass both),
@@ -378,7 +432,7 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     loss), "none" (every closure kept; plain least squares). A PCM set smaller than `min_clique` keeps
     nothing: a lone closure cannot be checked against another; nor is a closure to a frame alone in its
     odometry segment (runs and weak_steps cut the chain) ever consistent. weak_steps (N-1,) bool: odometry steps
-    that are unknown (see optimise); PCM does not test loops across them."""
+    that are unknown (see optimise); PCM does not test loops across them. finish, chronological: as in optimise."""
     if method not in METHODS:
         raise ValueError(f"method {method!r}: one of {', '.join(METHODS)}")
     if dof not in (3, 6):
@@ -409,7 +463,7 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     sel = np.flatnonzero(kept)
     poses, w = optimise(X, src[sel], dst[sel], Z[sel], noise, dof=dof, rotation_only=rot_only[sel],
                         probability=probability, runs=runs, robust=method in ("pcm+gnc", "gnc"), weak_steps=weak,
-                        mu_step=mu_step)
+                        mu_step=mu_step, finish=finish, chronological=chronological)
     seconds["optimise"] = time.perf_counter() - t0
     weight = np.full(k, np.nan)
     weight[sel] = w
@@ -423,6 +477,14 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     consistent &= ~unchecked
     return ConsistencyResult(consistent=consistent, poses=poses, pcm_kept=kept, gnc_weight=weight,
                              unchecked=unchecked, seconds=seconds)
+
+
+def check_with(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.ndarray, src: np.ndarray,
+               dst: np.ndarray, relative: np.ndarray, dof: int) -> np.ndarray:
+    """(K,) bool: the closures check_closures keeps under the consistency stage's method and noise settings
+    (settings: its method, probability and noise keys), gaps (N,) the frames without a registration."""
+    return check_closures(odometry, src, dst, relative, noise=noise_from(settings), dof=dof, method=settings["method"],
+                          probability=settings["probability"], runs=runs, weak_steps=gaps[1:], finish=False).consistent
 
 
 # --------------------------------------------------------------------------------------------------
