@@ -521,6 +521,10 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     score = np.array([_value(r, first) for r in res])
     accepted = ok & (score > threshold)
     extra = {}
+    if null == "mirror":  # verify.graph_check's weak pairs: above the far half's threshold, for the pose graph to judge
+        far_half = np.abs(sample[:, 1] - sample[:, 0]) > 2 * NULL_NEAR_WINDOW
+        extra["threshold_far_half"] = round(quantile(null_scores[far_half]), 4)
+        extra["above_far_half"] = ok & (score > extra["threshold_far_half"])
     if score_key == "both":
         null_lik = np.array([_value(r, "likelihood") for r in null_res])
         likelihood_threshold = quantile(null_lik)
@@ -612,6 +616,10 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
         "pairs_per_s": round(len(pairs) / res["check_s"], 1), "prep_s": round(res["prep_s"], 2),
         "workers": workers, "unscorable_reasons": res.get("reasons", {}), "settings": res.get("settings", {}),
     }
+    if "above_far_half" in res:  # what the pose graph of a run gets to judge (verify.graph_check)
+        row["threshold_far_half"] = res["threshold_far_half"]
+        for name_, sel in (("true", label), ("false", kind == "false"), ("hard_false", kind == "hard")):
+            row[f"{name_}_above_far_half"] = round(float(res["above_far_half"][sel].mean()), 4)
     if "rejected_slid" in res:  # verify.slide_window
         row["rejected_slid"] = res["rejected_slid"]
     if "transform_matched" in res:  # before verify.polish_poses

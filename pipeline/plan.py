@@ -25,7 +25,7 @@ from stages import (calibrate, consistency, describe, evaluate, expand, export, 
 
 # keys that change how work is split, never its result: kept out of cache keys
 PARALLELISM_KEYS = ("ingest.chunk_frames", "verify.shard_pairs", "expand.chunk_frames")
-# consistency settings the propagation's seed check (expand.propagation_seeds = consistent) and verify.weak_pairs use
+# consistency settings the propagation's seed check (expand.propagation_seeds = consistent) and verify.graph_check use
 SEED_CHECK_KEYS = {"method", "probability", "odom_sigma_t", "odom_sigma_r", "odom_bias_r", "closure_sigma_t",
                    "closure_sigma_r"}
 
@@ -106,13 +106,14 @@ def build_plan(conf: PipelineConfig, input_manifest: list, modality: str, has_po
                 if conf.expand.propagation_seeds == "consistent":  # the seeds checked as the consistency stage does
                     extra["seed_check"] = conf.consistency.model_dump(include=SEED_CHECK_KEYS)
             nodes.append(_node(expand, conf, deps, epoch=e, extra=extra))
-            weak = {}  # verify.weak_pairs = graph: the weak 2D pairs checked as the consistency stage does
-            if conf.verify.weak_pairs == "graph" and conf.consistency.enabled and modality != "panorama":
-                weak = {"weak_check": {**conf.consistency.model_dump(include=SEED_CHECK_KEYS),
-                                       "odometry": conf.consistency.odometry,
-                                       "min_fitness": conf.consistency.odometry_min_fitness}}
+            graph = {}  # verify.graph_check: 2D pairs checked as the consistency stage does
+            if conf.verify.graph_check != "off" and conf.consistency.enabled and conf.consistency.method != "none" \
+                    and modality != "panorama":  # method none keeps every closure: no check at all
+                graph = {"closure_check": {**conf.consistency.model_dump(include=SEED_CHECK_KEYS),
+                                           "odometry": conf.consistency.odometry,
+                                           "min_fitness": conf.consistency.odometry_min_fitness}}
             nodes.append(_node(verify, conf, {"candidates": nodes[-1].id, "frames": "ingest", "labels": labels,
-                                              "calibration": "calibrate"}, epoch=e, extra=weak, resumable=True))
+                                              "calibration": "calibrate"}, epoch=e, extra=graph, resumable=True))
             nodes.append(_node(merge, conf, {"labels": labels, "verified": nodes[-1].id}, epoch=e))
             labels = nodes[-1].id
     export_deps = {"frames": "ingest", "model": model, "labels": labels}

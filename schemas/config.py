@@ -288,13 +288,16 @@ class VerifyConfig(Section):
     slide_margin: float = Field(0.05, ge=0, description="slide_window: mean likelihood by which the pose beyond "
                                 "the search window must fit better (CARMEN: the wrong pairs gain 0.06-0.2, right "
                                 "ones at most 0.043)")
-    weak_pairs: Literal["graph", "reject"] = Field(
-        "graph", description="2D laser, threshold_rule = null, null = mirror, null_score = margin: a pair below the "
-        "null's threshold whose margin passes that of the null's far half alone (frames far apart in time, "
-        "mirrored; lower where a mirrored neighbour still fits like a corridor: aces 0.40 -> 0.28) is accepted "
-        "when the robust pose graph of the odometry and the closures accepted so far, this epoch's and these keeps "
-        "it (the consistency stage's method and noise settings); graph = so, reject = never (off, or when the "
-        "consistency stage is off). The pose graph rules out the look-alike corridor the margin cannot (README)")
+    graph_check: Literal["weak", "all", "off"] = Field(
+        "all", description="2D laser: which pairs the robust pose graph of the odometry and the closures accepted "
+        "so far (earlier epochs', this epoch's and these; the consistency stage's method and noise settings) must "
+        "keep to be accepted. all = every pair that passes, and the weak ones: below the null's threshold, with a "
+        "margin that passes the threshold of the null's far half alone (frames far apart in time, mirrored; "
+        "lower where a mirrored neighbour still fits like a corridor: aces 0.28 against 0.40; threshold_rule = "
+        "null, null = mirror, null_score = margin); weak = the weak ones only (the others as the matcher decides); "
+        "off = no graph, no weak pairs (also when the consistency stage is off or its method is none). The margin cannot tell a "
+        "corridor from a look-alike one, the motion between the closures can: aces' verified edges 77 -> 99 % "
+        "right, coverage 23 -> 74 % (README)")
     prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "

@@ -31,7 +31,7 @@ VERSION = 13  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser sub
 # again scan against submap, and those that hold are refined with a prior toward the typical step; 11: a link
 # the prior would make fit worse keeps its pose; the 2D null's size is verify.planar_null_pairs; 12: ... and so does
 # one the prior would make longer than the step limit; 13: the 2D null's far half has its own margin threshold
-# (verify.weak_pairs)
+# (verify.graph_check)
 SECTIONS = ("verify", "ingest")  # ingest: the voxel and normal settings 3D LiDAR submaps are prepared with
 
 SUBMAP_CHUNK_FRAMES = 250  # frames per submap task: 8 tasks for 2,000 frames, each carrying ~2 MB of clouds

@@ -22,7 +22,7 @@ VERSION = 11  # 2: 2D laser scans checked by the correlative matcher against sub
 # their agreement with the predicted pose (verify.prior_check); 9: accepted 2D laser pairs' poses polished at one
 # voxel's precision (verify.polish_poses); 10: accepted 2D laser pairs that fit better beyond the search window
 # rejected (verify.slide_window); 11: 2D laser pairs between the null's threshold and its far half's accepted when the
-# robust pose graph keeps them (verify.weak_pairs)
+# robust pose graph keeps them (verify.graph_check)
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -155,15 +155,16 @@ def _reject_slid(store: PlanarStore, table: pa.Table, pairs: np.ndarray, poses: 
     return table, accepted & ~slid, int(slid.sum())
 
 
-WEAK_INCONSISTENT = "below threshold; above the far null's, but not consistent with the motion and the other closures"
+INCONSISTENT = "not consistent with the motion and the other closures"
+WEAK_INCONSISTENT = f"below threshold; above the far null's, but {INCONSISTENT}"
 
 
-def confirm_weak(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: np.ndarray, accepted: np.ndarray,
-                 weak: np.ndarray) -> np.ndarray:
-    """(K,) bool: the weak pairs (verify.weak_pairs) the robust pose graph keeps, the graph of the odometry
-    (consistency.odometry) and every closure accepted so far: earlier epochs', this epoch's and the weak ones.
-    A margin that a mirrored corridor reaches cannot tell one corridor from a look-alike; the motion between
-    the closures can."""
+def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: np.ndarray,
+                closures: np.ndarray) -> np.ndarray:
+    """(K,) bool: the pairs among `closures` (K,) that the robust pose graph keeps (verify.graph_check), the
+    graph of the odometry (consistency.odometry), the closures accepted in earlier epochs and these. A margin
+    that a mirrored corridor reaches cannot tell one corridor from a look-alike; the motion between the
+    closures can."""
     from stages.geometry.posegraph import check_with
     from stages.io.odometry import odometry_of
     from stages.learning.labels import load_labels
@@ -173,15 +174,14 @@ def confirm_weak(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses:
                                     check["min_fitness"])
     _, decisions = load_labels(inputs["labels"])
     earlier = decisions.filter(decisions.column("accepted"))
-    now = np.flatnonzero(accepted | weak)
+    now = np.flatnonzero(closures)
     src = np.r_[earlier.column("src").to_numpy(), pairs[now, 0]].astype(np.int64)
     dst = np.r_[earlier.column("dst").to_numpy(), pairs[now, 1]].astype(np.int64)
     relative = np.concatenate([np.array(earlier.column("relative_pose").to_pylist(), np.float64).reshape(-1, 4, 4),
                                poses[now]])
-    kept = check_with(check, odometry, gaps, runs, src, dst, relative, dof=3)[earlier.num_rows:]
-    confirmed = np.zeros(len(weak), dtype=bool)
-    confirmed[now] = kept
-    return confirmed & weak
+    kept = np.zeros(len(closures), dtype=bool)
+    kept[now] = check_with(check, odometry, gaps, runs, src, dst, relative, dof=3)[earlier.num_rows:]
+    return kept
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
@@ -246,8 +246,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             why[by_prior] = ""
         table = table.append_column("accepted_by_prior", pa.array(by_prior))
         weak = np.zeros(len(accepted), dtype=bool)
-        if planar and "weak_check" in conf and cfg["weak_pairs"] == "graph" and cfg["threshold_rule"] == "null" \
-                and cfg["null"] == "mirror" and null_rule(cfg) == "margin":
+        graph = cfg["graph_check"] if planar and "closure_check" in conf else "off"
+        if graph != "off" and cfg["threshold_rule"] == "null" and cfg["null"] == "mirror" and null_rule(cfg) == "margin":
             limit = json.loads((inputs["calibration"] / "null_thresholds.json").read_text())["margin_far"]
             weak = ok.astype(bool) & ~accepted & (score >= limit)
         pairs = np.stack([src, dst], axis=1)
@@ -257,11 +257,16 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             table, kept, slid = _reject_slid(checker, table, pairs, poses, accepted | weak, why, cfg["slide_window"],
                                              cfg["slide_margin"], env.executor)
             accepted, weak = accepted & kept, weak & kept
-        if weak.any():
-            confirmed = confirm_weak(conf["weak_check"], inputs, pairs, poses, accepted, weak)
-            why[weak & ~confirmed] = WEAK_INCONSISTENT
-            why[confirmed] = ""
-            accepted = accepted | confirmed
+        if weak.any() or (graph == "all" and accepted.any()):
+            kept = graph_keeps(conf["closure_check"], inputs, pairs, poses, accepted | weak)
+            refused = (accepted if graph == "all" else np.zeros_like(accepted)) & ~kept
+            why[refused] = INCONSISTENT
+            why[weak & ~kept] = WEAK_INCONSISTENT
+            why[weak & kept] = ""
+            accepted = (accepted & ~refused) | (weak & kept)
+            graph_refused = int(refused.sum())
+        else:
+            graph_refused = 0
         if planar:
             table = table.append_column("weak", pa.array(weak))
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
@@ -288,6 +293,7 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
     return {"pairs": len(src), "accepted": int(accepted.sum()), "matcher": "correlative" if planar else "default",
             **({"poses_polished": polished} if planar and cfg["polish_poses"] else {}),
             **({"rejected_slid": slid} if slide else {}),
-            **({"weak_pairs": int(weak.sum()), "weak_confirmed": int((weak & accepted).sum())} if planar else {}),
+            **({"weak_pairs": int(weak.sum()), "weak_confirmed": int((weak & accepted).sum()),
+                "graph_refused": graph_refused} if planar else {}),
             "unscorable": counts, "frames_unverifiable": int(len(touched) - len(scored)),
             "pairs_per_s": None if env.elapsed() == 0 else round(len(src) / env.elapsed(), 1)}

@@ -471,7 +471,7 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     assert with_prior.accepted.values[is_true].mean() > accepted[is_true].mean()
     assert pose_ok[by_prior & is_true].all() and by_prior[~is_true].mean() <= 0.05
 
-    # verify.weak_pairs = graph: pairs between the null's threshold and its far half's are kept only when the
+    # verify.graph_check = weak: pairs between the null's threshold and its far half's are kept only when the
     # robust pose graph of the odometry and the closures keeps them (the plan passes the consistency settings)
     from pipeline.plan import SEED_CHECK_KEYS
     from stages import temporal
@@ -483,7 +483,7 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     env.dataset_root = spec.root
     temporal.main(conf, {"frames": frames}, labels, env)
     check = {**{k: conf["consistency"][k] for k in SEED_CHECK_KEYS}, "odometry": "registrations", "min_fitness": 0.5}
-    weak_conf = {**conf, "weak_check": check}
+    weak_conf = {**conf, "closure_check": check, "verify": {**conf["verify"], "graph_check": "weak"}}
     inputs = {"frames": frames, "candidates": tmp_path, "calibration": cal, "labels": labels}
     pq.write_table(pa.table({"src": pairs[:, 0], "dst": pairs[:, 1],
                              "feature_distance": np.zeros(len(pairs), np.float32)}), tmp_path / "candidates.parquet")
@@ -508,9 +508,18 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     wrong = np.array([1, 4, 7]) % len(rows)
     true_poses[wrong[:2], :3, 3] += true_poses[wrong[:2], :3, 0] * 4.0
     true_poses[wrong[2], :2, :2] *= -1.0
-    confirmed = verify.confirm_weak(check, inputs, pairs[rows], true_poses, np.zeros(len(rows), bool),
-                                    np.ones(len(rows), bool))
+    confirmed = verify.graph_keeps(check, inputs, pairs[rows], true_poses, np.ones(len(rows), bool))
     assert not confirmed[wrong].any() and np.delete(confirmed, wrong).all()
+    # graph_check = all: the pairs above the threshold must be kept by the graph too
+    every_out = tmp_path / "ver_all"
+    every_out.mkdir()
+    every_conf = {**weak_conf, "verify": {**conf["verify"], "graph_check": "all"}}
+    every = verify.main(every_conf, inputs, every_out, _env())
+    every_table = pq.read_table(every_out / "verified.parquet").to_pandas()
+    refused = weak_table.accepted.values & ~every_table.accepted.values
+    assert not (every_table.accepted.values & ~weak_table.accepted.values).any()
+    assert (every_table.reason.values[refused & ~weak] == verify.INCONSISTENT).all()
+    assert every["graph_refused"] == (refused & ~weak).sum()
 
 
 def test_real_carmen_scans_get_a_usable_voxel():

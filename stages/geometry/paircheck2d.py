@@ -570,7 +570,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     rate = float(verify_cfg["false_accept_rate"])
     threshold = null_threshold(scores, rate)
     thresholds = {name: null_threshold(values[name], rate) for name in ("likelihood", "margin")}
-    # the far half alone (frames far apart in time, mirrored): the lower bar of verify.weak_pairs
+    # the far half alone (frames far apart in time, mirrored): the lower bar of verify.graph_check = weak
     far = np.abs(pairs[:, 1] - pairs[:, 0]) > 2 * NULL_NEAR_WINDOW if len(pairs) else np.zeros(0, dtype=bool)
     thresholds["margin_far"] = null_threshold(values["margin"][far], rate)
     (out / "null_thresholds.json").write_text(json.dumps(thresholds))
