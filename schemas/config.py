@@ -295,9 +295,9 @@ class VerifyConfig(Section):
         "margin that passes the threshold of the null's far half alone (frames far apart in time, mirrored; "
         "lower where a mirrored neighbour still fits like a corridor: aces 0.28 against 0.40; threshold_rule = "
         "null, null = mirror, null_score = margin); weak = the weak ones only (the others as the matcher decides); "
-        "off = no graph, no weak pairs (also when the consistency stage is off or its method is none). The margin cannot tell a "
-        "corridor from a look-alike one, the motion between the closures can: aces' verified edges 77 -> 99 % "
-        "right, coverage 23 -> 74 % (README)")
+        "off = no graph, no weak pairs (also when the consistency stage is off or its method is none). The "
+        "margin cannot tell a corridor from a look-alike one, the motion between the closures can: aces' verified "
+        "edges 77 -> 99 % right, coverage 23 -> 74 % (README)")
     prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "

@@ -247,7 +247,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
         table = table.append_column("accepted_by_prior", pa.array(by_prior))
         weak = np.zeros(len(accepted), dtype=bool)
         graph = cfg["graph_check"] if planar and "closure_check" in conf else "off"
-        if graph != "off" and cfg["threshold_rule"] == "null" and cfg["null"] == "mirror" and null_rule(cfg) == "margin":
+        if graph != "off" and cfg["threshold_rule"] == "null" and cfg["null"] == "mirror" and \
+                null_rule(cfg) == "margin":  # the far half's threshold is a lower margin threshold of the mirror null
             limit = json.loads((inputs["calibration"] / "null_thresholds.json").read_text())["margin_far"]
             weak = ok.astype(bool) & ~accepted & (score >= limit)
         pairs = np.stack([src, dst], axis=1)
