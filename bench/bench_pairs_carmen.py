@@ -466,7 +466,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
     from schemas.config import VerifyConfig
-    from stages.geometry.paircheck2d import LINK_MIN_SCORE, NULL_NEAR_WINDOW, NULL_SEED, null_pairs as make_null
+    from stages.geometry.paircheck2d import LINK_MIN_SCORE, NULL_NEAR_WINDOW, NULL_SEED, far_apart, null_pairs as make_null
 
     defaults = VerifyConfig()
     score_key = defaults.null_score if score_key is None else score_key
@@ -522,8 +522,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     accepted = ok & (score > threshold)
     extra = {}
     if null == "mirror":  # verify.graph_check's weak pairs: above the far half's threshold, for the pose graph to judge
-        far_half = np.abs(sample[:, 1] - sample[:, 0]) > 2 * NULL_NEAR_WINDOW
-        extra["threshold_far_half"] = round(quantile(null_scores[far_half]), 4)
+        extra["threshold_far_half"] = round(quantile(null_scores[far_apart(sample, NULL_NEAR_WINDOW)]), 4)
         extra["above_far_half"] = ok & (score > extra["threshold_far_half"])
     if score_key == "both":
         null_lik = np.array([_value(r, "likelihood") for r in null_res])

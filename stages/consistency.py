@@ -13,12 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from stages.geometry.posegraph import ate_rigid, check_closures, noise_from, relative_to_first
 from stages.io.odometry import equals_ground_truth, odometry_of, planar_scans
-from stages.learning.labels import load_labels
+from stages.learning.labels import accepted_closures, load_labels
 
 VERSION = 5  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
 # 3: auto skips a dataset odometry that equals the ground truth; 4: closures to a frame alone in its odometry
@@ -37,14 +36,10 @@ def graph_inputs(cfg: dict, inputs: dict[str, Path]) -> dict:
     runs = pq.read_table(frames_dir / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
     odometry, source, gaps = odometry_of(cfg["odometry"], frames_dir, inputs.get("calibration"), runs,
                                          cfg["odometry_min_fitness"])
-    _, decisions = load_labels(inputs["labels"])
-    accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
-    src = accepted.column("src").to_numpy().astype(np.int64)
+    src, dst, relative = accepted_closures(load_labels(inputs["labels"])[1])
     panorama = meta["modality"] == "panorama"
-    return {"odometry": odometry, "source": source, "gaps": gaps, "runs": runs, "src": src,
-            "dst": accepted.column("dst").to_numpy().astype(np.int64),
-            "relative": np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4),
-            "dof": 3 if panorama or planar_scans(frames_dir) else 6, "panorama": panorama}
+    return {"odometry": odometry, "source": source, "gaps": gaps, "runs": runs, "src": src, "dst": dst,
+            "relative": relative, "dof": 3 if panorama or planar_scans(frames_dir) else 6, "panorama": panorama}
 
 
 def check(cfg: dict, graph: dict, **options):

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from stages.learning.labels import csr_contains, load_labels
+from stages.learning.labels import accepted_closures, csr_contains, load_labels
 from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pair_distances, top_k_pairs,
                                         union_pairs)
 from stages.retrieval.propagate import joined, propagated_pairs
@@ -88,21 +87,20 @@ def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, input
 
     src, dst, proposed = pairs
     n = len(sets["pos"][0]) - 1
-    accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
-    if accepted.num_rows == 0:
+    seed_src, seed_dst, relative = accepted_closures(decisions)
+    closures = len(seed_src)
+    if closures == 0:
         return src, dst, proposed, [None] * len(src), {}
     runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
     odometry, _, gaps = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"], runs,
                                     odometry_cfg["min_fitness"])
     # a frame without a registration breaks the chain: nothing is predicted across it
     segments = odometry_segments(runs, gaps)
-    relative = np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    seed_src, seed_dst = accepted.column("src").to_numpy(), accepted.column("dst").to_numpy()
     if seed_check is not None:  # a wrong closure would propose its look-alike neighbours as a consistent streak
         kept = check_with(seed_check, odometry, gaps, runs, seed_src, seed_dst, relative,
                           dof=3 if planar_scans(inputs["frames"]) else 6)
         seed_src, seed_dst, relative = seed_src[kept], seed_dst[kept], relative[kept]
-    seeds = {"propagation_seeds": int(len(seed_src)), "closures_not_seeding": int(accepted.num_rows - len(seed_src))}
+    seeds = {"propagation_seeds": int(len(seed_src)), "closures_not_seeding": int(closures - len(seed_src))}
     a, b, _, pose = propagated_pairs(odometry, segments, seed_src, seed_dst, relative, cfg["propagation_window"],
                                      cfg["propagation_radius"])
     keep = ~np.isin(a * n + b, decided) & ~csr_contains(sets["nonneg"], a, b)

@@ -167,20 +167,17 @@ def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: 
     closures can."""
     from stages.geometry.posegraph import check_with
     from stages.io.odometry import odometry_of
-    from stages.learning.labels import load_labels
+    from stages.learning.labels import accepted_closures, load_labels
 
     runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
     odometry, _, gaps = odometry_of(check["odometry"], inputs["frames"], inputs["calibration"], runs,
                                     check["min_fitness"])
-    _, decisions = load_labels(inputs["labels"])
-    earlier = decisions.filter(decisions.column("accepted"))
+    earlier_src, earlier_dst, earlier_relative = accepted_closures(load_labels(inputs["labels"])[1])
     now = np.flatnonzero(closures)
-    src = np.r_[earlier.column("src").to_numpy(), pairs[now, 0]].astype(np.int64)
-    dst = np.r_[earlier.column("dst").to_numpy(), pairs[now, 1]].astype(np.int64)
-    relative = np.concatenate([np.array(earlier.column("relative_pose").to_pylist(), np.float64).reshape(-1, 4, 4),
-                               poses[now]])
+    src, dst = np.r_[earlier_src, pairs[now, 0]], np.r_[earlier_dst, pairs[now, 1]]
+    relative = np.concatenate([earlier_relative, poses[now]])
     kept = np.zeros(len(closures), dtype=bool)
-    kept[now] = check_with(check, odometry, gaps, runs, src, dst, relative, dof=3)[earlier.num_rows:]
+    kept[now] = check_with(check, odometry, gaps, runs, src, dst, relative, dof=3)[len(earlier_src):]
     return kept
 
 

@@ -300,8 +300,8 @@ def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str =
     if n < 2:
         return np.zeros((0, 2), dtype=np.int64)
     a = rng.integers(0, n, 2 * count)
-    far_b = rng.integers(0, n, 2 * count)
-    far = np.stack([a, far_b], 1)[np.abs(far_b - a) > 2 * window]
+    far = np.stack([a, rng.integers(0, n, 2 * count)], 1)
+    far = far[far_apart(far, window)]
     if kind in ("far", "mirror-far"):
         return np.sort(far[:count], axis=1).astype(np.int64)
     near_b = np.clip(a + rng.integers(1, window + 1, 2 * count), 0, n - 1)
@@ -309,6 +309,11 @@ def null_pairs(runs: np.ndarray, window: int, count: int, seed: int, kind: str =
     half = min(len(near), count // 2)
     pairs = np.concatenate([near[:half], far[: count - half]])
     return np.sort(pairs, axis=1).astype(np.int64)
+
+
+def far_apart(pairs: np.ndarray, window: int) -> np.ndarray:
+    """(K,) bool: the pairs (K, 2) more than 2 windows apart in time, the null's far half."""
+    return np.abs(pairs[:, 1] - pairs[:, 0]) > 2 * window
 
 
 def null_threshold(scores: np.ndarray, false_accept_rate: float) -> float:
@@ -571,8 +576,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     threshold = null_threshold(scores, rate)
     thresholds = {name: null_threshold(values[name], rate) for name in ("likelihood", "margin")}
     # the far half alone (frames far apart in time, mirrored): the lower bar of verify.graph_check = weak
-    far = np.abs(pairs[:, 1] - pairs[:, 0]) > 2 * NULL_NEAR_WINDOW if len(pairs) else np.zeros(0, dtype=bool)
-    thresholds["margin_far"] = null_threshold(values["margin"][far], rate)
+    thresholds["margin_far"] = null_threshold(values["margin"][far_apart(pairs, NULL_NEAR_WINDOW)], rate)
     (out / "null_thresholds.json").write_text(json.dumps(thresholds))
     ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     linked = np.zeros(n, dtype=bool)

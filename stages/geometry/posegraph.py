@@ -394,13 +394,11 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
         # GNC's short inner solves decide the inliers but can stop short of the minimum when the odometry
         # starts far off (chained registrations drift tens of metres): finish with plain least squares
         # over the odometry and the inlier closures, from where GNC ended
-        if not finish:
-            return np.stack([_matrix(result.atPose2(i) if dof == 3 else result.atPose3(i), dof) for i in range(n)]), \
-                weights
-        inliers = gtsam.NonlinearFactorGraph()
-        for f in known + [closure_index[c] for c in np.flatnonzero(weights > 0.5)]:
-            inliers.add(graph.at(f))
-        result = _least_squares(inliers, result, steps, dof, chronological)
+        if finish:
+            inliers = gtsam.NonlinearFactorGraph()
+            for f in known + [closure_index[c] for c in np.flatnonzero(weights > 0.5)]:
+                inliers.add(graph.at(f))
+            result = _least_squares(inliers, result, steps, dof, chronological)
     poses = np.stack([_matrix(result.atPose2(i) if dof == 3 else result.atPose3(i), dof) for i in range(n)])
     return poses, weights
 

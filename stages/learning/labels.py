@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 CSR = tuple[np.ndarray, np.ndarray]
@@ -128,6 +129,13 @@ def load_labels(folder: Path) -> tuple[dict[str, CSR], pa.Table]:
     sets = {name: (np.load(folder / f"{name}_indptr.npy"), np.load(folder / f"{name}_indices.npy"))
             for name in SETS}
     return sets, pq.read_table(folder / "decisions.parquet")
+
+
+def accepted_closures(decisions: pa.Table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(src, dst, relative poses (K, 4, 4)) of the accepted decisions: the closures verified so far."""
+    accepted = decisions.filter(pc.equal(decisions.column("accepted"), True))
+    return (accepted.column("src").to_numpy().astype(np.int64), accepted.column("dst").to_numpy().astype(np.int64),
+            np.array(accepted.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4))
 
 
 def empty_decisions() -> pa.Table:
