@@ -298,6 +298,17 @@ class VerifyConfig(Section):
         "off = no graph, no weak pairs (also when the consistency stage is off or its method is none). The "
         "margin cannot tell a corridor from a look-alike one, the motion between the closures can: aces' verified "
         "edges 77 -> 99 % right, coverage 23 -> 74 % (README)")
+    graph_false_accept_rate: float = Field(0.02, gt=0, lt=1, description="graph_check weak or all: share of the "
+                                           "null's far half whose margin passes the weak pairs' threshold (the "
+                                           "pose graph judges the pairs that pass it); 0.002 (as the null's): "
+                                           "aces' coverage 74 % against 91 %; 0.05 with graph_weak = together "
+                                           "let a flipped corridor into csail's graph (README)")
+    graph_weak: Literal["together", "after"] = Field(
+        "after", description="graph_check weak or all: together = one graph judges the weak pairs with the "
+        "others; after = the others first (as graph_check says), then the weak ones against every closure kept so "
+        "far taken as an inlier, and only where the odometry or those closures tie the pair's frames: weak pairs "
+        "can neither outvote the others nor join stretches of odometry (cut by failed links) alone "
+        "(freiburg-campus at graph_false_accept_rate 0.02 with together: 38 closures 195 m off kept, README)")
     prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "

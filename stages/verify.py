@@ -159,26 +159,22 @@ INCONSISTENT = "not consistent with the motion and the other closures"
 WEAK_INCONSISTENT = f"below threshold; above the far null's, but {INCONSISTENT}"
 
 
-def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: np.ndarray,
-                closures: np.ndarray) -> np.ndarray:
-    """(K,) bool: the pairs among `closures` (K,) that the robust pose graph keeps (verify.graph_check), the
-    graph of the odometry (consistency.odometry), the closures accepted in earlier epochs and these. A margin
-    that a mirrored corridor reaches cannot tell one corridor from a look-alike; the motion between the
-    closures can."""
-    from stages.geometry.posegraph import check_with
+def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray,
+                weak: np.ndarray | None = None, graph_check: str = "all", graph_weak: str = "together") -> np.ndarray:
+    """(K,) bool: which of the pairs, strong or weak, the robust pose graph accepts (verify.graph_check and
+    graph_weak, posegraph.keep_pairs), the graph of the odometry (consistency.odometry), the closures accepted
+    in earlier epochs and these. A margin that a mirrored corridor reaches cannot tell one corridor from a
+    look-alike; the motion between the closures can."""
+    from stages.geometry.posegraph import keep_pairs
     from stages.io.odometry import odometry_of
     from stages.learning.labels import accepted_closures, load_labels
 
     runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
     odometry, _, gaps = odometry_of(check["odometry"], inputs["frames"], inputs["calibration"], runs,
                                     check["min_fitness"])
-    earlier_src, earlier_dst, earlier_relative = accepted_closures(load_labels(inputs["labels"])[1])
-    now = np.flatnonzero(closures)
-    src, dst = np.r_[earlier_src, pairs[now, 0]], np.r_[earlier_dst, pairs[now, 1]]
-    relative = np.concatenate([earlier_relative, poses[now]])
-    kept = np.zeros(len(closures), dtype=bool)
-    kept[now] = check_with(check, odometry, gaps, runs, src, dst, relative, dof=3)[len(earlier_src):]
-    return kept
+    earlier = accepted_closures(load_labels(inputs["labels"])[1])
+    weak = np.zeros(len(strong), dtype=bool) if weak is None else weak
+    return keep_pairs(check, odometry, gaps, runs, earlier, pairs, poses, strong, weak, graph_check, graph_weak)
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
@@ -256,12 +252,12 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                                              cfg["slide_margin"], env.executor)
             accepted, weak = accepted & kept, weak & kept
         if weak.any() or (graph == "all" and accepted.any()):
-            kept = graph_keeps(conf["closure_check"], inputs, pairs, poses, accepted | weak)
-            refused = (accepted if graph == "all" else np.zeros_like(accepted)) & ~kept
+            kept = graph_keeps(conf["closure_check"], inputs, pairs, poses, accepted, weak, graph, cfg["graph_weak"])
+            refused = accepted & ~kept
             why[refused] = INCONSISTENT
             why[weak & ~kept] = WEAK_INCONSISTENT
             why[weak & kept] = ""
-            accepted = (accepted & ~refused) | (weak & kept)
+            accepted = kept
             graph_refused = int(refused.sum())
         else:
             graph_refused = 0

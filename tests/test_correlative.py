@@ -15,9 +15,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from stages.geometry import correlative as co
-from stages.geometry.paircheck2d import (LINK_MAX_STEP_RATIO, LINK_REPAIR_MIN_MARGIN, apply_step_prior, failure_warning,
-                                         mark_weak_links, null_pairs, null_threshold, planar_schema, repair_links,
-                                         settle_links)
+from stages.geometry.paircheck2d import (LINK_MAX_STEP_RATIO, LINK_REPAIR_MIN_MARGIN, NULL_NEAR_WINDOW, NULL_SEED,
+                                         apply_step_prior, failure_warning, far_apart, mark_weak_links, null_pairs,
+                                         null_threshold, planar_schema, repair_links, settle_links)
 from stages.geometry.sensor_settings import derive_settings, measure_scans
 from stages.geometry.submaps import build_submap, se2, se2_inv, submap_members, transform_xy, voxelise_xy
 
@@ -483,7 +483,9 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     env.dataset_root = spec.root
     temporal.main(conf, {"frames": frames}, labels, env)
     check = {**{k: conf["consistency"][k] for k in SEED_CHECK_KEYS}, "odometry": "registrations", "min_fitness": 0.5}
-    weak_conf = {**conf, "closure_check": check, "verify": {**conf["verify"], "graph_check": "weak"}}
+    # one graph judging the weak pairs with the others (graph_weak = together); after: below
+    weak_conf = {**conf, "closure_check": check,
+                 "verify": {**conf["verify"], "graph_check": "weak", "graph_weak": "together"}}
     inputs = {"frames": frames, "candidates": tmp_path, "calibration": cal, "labels": labels}
     pq.write_table(pa.table({"src": pairs[:, 0], "dst": pairs[:, 1],
                              "feature_distance": np.zeros(len(pairs), np.float32)}), tmp_path / "candidates.parquet")
@@ -491,6 +493,10 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     weak_table = pq.read_table(weak_out / "verified.parquet").to_pandas()
     limits = json.loads((cal / "null_thresholds.json").read_text())
     assert limits["margin_far"] <= limits["margin"]
+    # the weak pairs' threshold: the far half's margins at verify.graph_false_accept_rate
+    far = far_apart(null_pairs(np.zeros(n, np.int64), NULL_NEAR_WINDOW, 100, NULL_SEED), NULL_NEAR_WINDOW)
+    rate = conf["verify"]["graph_false_accept_rate"]
+    assert limits["margin_far"] == pytest.approx(np.quantile(np.load(cal / "null_margin.npy")[far], 1 - rate))
     weak = weak_table.weak.values
     slid_now = weak_table.reason.values == verify.SLID
     expected = weak_table.ok.values & (weak_table.margin.values >= limits["margin_far"]) & ~accepted
@@ -513,13 +519,25 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     # graph_check = all: the pairs above the threshold must be kept by the graph too
     every_out = tmp_path / "ver_all"
     every_out.mkdir()
-    every_conf = {**weak_conf, "verify": {**conf["verify"], "graph_check": "all"}}
+    every_conf = {**weak_conf, "verify": {**conf["verify"], "graph_check": "all", "graph_weak": "together"}}
     every = verify.main(every_conf, inputs, every_out, _env())
     every_table = pq.read_table(every_out / "verified.parquet").to_pandas()
     refused = weak_table.accepted.values & ~every_table.accepted.values
     assert not (every_table.accepted.values & ~weak_table.accepted.values).any()
     assert (every_table.reason.values[refused & ~weak] == verify.INCONSISTENT).all()
     assert every["graph_refused"] == (refused & ~weak).sum()
+    # graph_weak = after (the default): the pairs above the threshold as under all; the weak ones judged after,
+    # against them
+    after_out = tmp_path / "ver_after"
+    after_out.mkdir()
+    after_conf = {**weak_conf, "verify": {**conf["verify"], "graph_check": "all", "graph_weak": "after"}}
+    after = verify.main(after_conf, inputs, after_out, _env())
+    after_table = pq.read_table(after_out / "verified.parquet").to_pandas()
+    weak_after = after_table.weak.values
+    assert (weak_after == weak).all() and after["weak_pairs"] == weak.sum()
+    refused_weak = weak_after & ~after_table.accepted.values
+    assert (after_table.reason.values[refused_weak] == verify.WEAK_INCONSISTENT).all()
+    assert pose_ok[after_table.accepted.values].all()
 
 
 def test_real_carmen_scans_get_a_usable_voxel():

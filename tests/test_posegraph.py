@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("gtsam")
 
 from stages.geometry.posegraph import (Noise, ate_rigid, chain_odometry, check_closures, max_clique,  # noqa: E402
-                                       pairwise_consistency, planarise, relative_to_first, se2)
+                                       pairwise_consistency, planarise, relative_to_first, se2, tied_by)
 
 
 def _inv(T):
@@ -215,3 +215,27 @@ def test_a_solve_from_a_twisted_start_still_reaches_the_minimum():
     stuck, _ = optimise(odometry, src, dst, _inv(gt[src]) @ gt[dst], Noise(), robust=False, initial_poses=twisted,
                         chronological=False)
     assert ate_rigid(stuck, gt) > 5.0
+
+
+@pytest.mark.parametrize("method", ["gnc", "pcm+gnc"])
+def test_trusted_closures_are_kept_and_judge_the_others(method):
+    """verify.graph_weak = after: closures taken as inliers stay kept whatever the others say, and the others
+    must agree with them."""
+    rng = np.random.default_rng(2)
+    gt = relative_to_first(loop())
+    odo = relative_to_first(drift(gt, rng))
+    src, dst, rel, good = closures(gt, rng, streak=12)
+    res = check_closures(odo, src, dst, rel, method=method, trusted=good)
+    assert res.consistent[good].all() and not res.consistent[~good].any()
+    wrong = np.flatnonzero(~good)[0]
+    trusted = good.copy()
+    trusted[wrong] = True  # a wrong closure taken as an inlier is kept: the caller answers for what it trusts
+    assert check_closures(odo, src, dst, rel, method=method, trusted=trusted).consistent[trusted].all()
+
+
+def test_tied_by_joins_stretches_of_odometry_through_closures():
+    segments = np.repeat([0, 1, 2, 3], 5)  # frames 0-4, 5-9, 10-14 and 15-19, cut by failed links
+    src, dst = np.array([1, 2, 6, 3]), np.array([3, 7, 12, 17])
+    assert tied_by(segments, src, dst, np.array([4]), np.array([5])).tolist() == [True, True, False, False]
+    assert tied_by(segments, src, dst, np.array([4, 9]), np.array([5, 10])).tolist() == [True, True, True, False]
+    assert tied_by(segments, src, dst, np.zeros(0, int), np.zeros(0, int)).tolist() == [True, False, False, False]

@@ -575,8 +575,9 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     rate = float(verify_cfg["false_accept_rate"])
     threshold = null_threshold(scores, rate)
     thresholds = {name: null_threshold(values[name], rate) for name in ("likelihood", "margin")}
-    # the far half alone (frames far apart in time, mirrored): the lower bar of verify.graph_check = weak
-    thresholds["margin_far"] = null_threshold(values["margin"][far_apart(pairs, NULL_NEAR_WINDOW)], rate)
+    # the far half alone (frames far apart in time, mirrored), at verify.graph_false_accept_rate: the weak pairs' bar
+    thresholds["margin_far"] = null_threshold(values["margin"][far_apart(pairs, NULL_NEAR_WINDOW)],
+                                              float(verify_cfg["graph_false_accept_rate"]))
     (out / "null_thresholds.json").write_text(json.dumps(thresholds))
     ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     linked = np.zeros(n, dtype=bool)

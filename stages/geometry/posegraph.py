@@ -318,7 +318,7 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
              dof: int = 3, rotation_only: np.ndarray | None = None, probability: float = 0.99,
              runs: np.ndarray | None = None, robust: bool = True, weak_steps: np.ndarray | None = None,
              initial_poses: np.ndarray | None = None, mu_step: float = GNC_MU_STEP, finish: bool = True,
-             chronological: bool = True) -> tuple[np.ndarray, np.ndarray]:
+             chronological: bool = True, trusted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(optimised poses (N,4,4), per-closure GNC weight (K,)) for odometry + closures.
 
     Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers
@@ -330,7 +330,7 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     finish: after GNC, solve the odometry and the inlier closures by least squares (_least_squares); False when
     only the weights are wanted (the poses are then GNC's). chronological: every least-squares solve also
     starts from the graph solved in time order and keeps the lower error (_least_squares); False = from the
-    given start alone."""
+    given start alone. trusted (K,) bool: closures taken as inliers, as the odometry (weight 1)."""
     import gtsam
 
     X = np.asarray(odometry, dtype=np.float64)
@@ -373,8 +373,11 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     full = diag(_sigmas(noise.closure_t, noise.closure_r, dof))
     rot = diag(_sigmas(1e3, noise.closure_r, dof))  # translation unknown: effectively unconstrained
     closure_index = []
+    trusted = np.zeros(k, dtype=bool) if trusted is None else np.asarray(trusted, dtype=bool)
     for c in range(k):
         measured = planarise(Z[c]) if dof == 3 else Z[c]
+        if trusted[c]:
+            known.append(graph.size())
         closure_index.append(graph.size())
         graph.add(Between(int(src[c]), int(dst[c]), _gtsam_pose(measured, dof), rot if rot_only[c] else full))
     if k == 0 or not robust:
@@ -391,6 +394,7 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
         optimizer.setInlierCostThresholdsAtProbability(probability)
         result = optimizer.optimize()
         weights = np.asarray(optimizer.getWeights(), dtype=np.float64)[closure_index]
+        weights[trusted] = 1.0
         # GNC's short inner solves decide the inliers but can stop short of the minimum when the odometry
         # starts far off (chained registrations drift tens of metres): finish with plain least squares
         # over the odometry and the inlier closures, from where GNC ended
@@ -422,7 +426,7 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
                    rotation_only: np.ndarray | None = None, probability: float = 0.99,
                    runs: np.ndarray | None = None, weak_steps: np.ndarray | None = None,
                    min_clique: int = 2, mu_step: float = GNC_MU_STEP, finish: bool = True,
-                   chronological: bool = True) -> ConsistencyResult:
+                   chronological: bool = True, trusted: np.ndarray | None = None) -> ConsistencyResult:
     """Which closures are consistent with the odometry and with each other, and the optimised poses.
 
     method: "pcm+gnc" (PCM's largest consistent set, then GNC over it: a closure must pass both),
@@ -430,7 +434,8 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     loss), "none" (every closure kept; plain least squares). A PCM set smaller than `min_clique` keeps
     nothing: a lone closure cannot be checked against another; nor is a closure to a frame alone in its
     odometry segment (runs and weak_steps cut the chain) ever consistent. weak_steps (N-1,) bool: odometry steps
-    that are unknown (see optimise); PCM does not test loops across them. finish, chronological: as in optimise."""
+    that are unknown (see optimise); PCM does not test loops across them. finish, chronological, trusted
+    (closures taken as inliers; PCM keeps them too): as in optimise."""
     if method not in METHODS:
         raise ValueError(f"method {method!r}: one of {', '.join(METHODS)}")
     if dof not in (3, 6):
@@ -456,12 +461,15 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
         kept = max_clique(adjacency)
         if kept.sum() < min_clique:
             kept[:] = False
+        if trusted is not None:
+            kept |= np.asarray(trusted, dtype=bool)
         seconds["pcm"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     sel = np.flatnonzero(kept)
     poses, w = optimise(X, src[sel], dst[sel], Z[sel], noise, dof=dof, rotation_only=rot_only[sel],
                         probability=probability, runs=runs, robust=method in ("pcm+gnc", "gnc"), weak_steps=weak,
-                        mu_step=mu_step, finish=finish, chronological=chronological)
+                        mu_step=mu_step, finish=finish, chronological=chronological,
+                        trusted=None if trusted is None else np.asarray(trusted, dtype=bool)[sel])
     seconds["optimise"] = time.perf_counter() - t0
     weight = np.full(k, np.nan)
     weight[sel] = w
@@ -478,11 +486,63 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
 
 
 def check_with(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.ndarray, src: np.ndarray,
-               dst: np.ndarray, relative: np.ndarray, dof: int) -> np.ndarray:
+               dst: np.ndarray, relative: np.ndarray, dof: int, trusted: np.ndarray | None = None) -> np.ndarray:
     """(K,) bool: the closures check_closures keeps under the consistency stage's method and noise settings
-    (settings: its method, probability and noise keys), gaps (N,) the frames without a registration."""
+    (settings: its method, probability and noise keys), gaps (N,) the frames without a registration,
+    trusted (K,) the closures taken as inliers."""
     return check_closures(odometry, src, dst, relative, noise=noise_from(settings), dof=dof, method=settings["method"],
-                          probability=settings["probability"], runs=runs, weak_steps=gaps[1:], finish=False).consistent
+                          probability=settings["probability"], runs=runs, weak_steps=gaps[1:], finish=False,
+                          trusted=trusted).consistent
+
+
+def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.ndarray, earlier: tuple,
+               pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray, weak: np.ndarray, check: str = "all",
+               order: str = "together") -> np.ndarray:
+    """(K,) bool: which of the pairs (K, 2) with relative poses (K, 4, 4), strong (over the null's threshold) or
+    weak (only over its far half's), are accepted under verify.graph_check (`check`: all = the graph must keep
+    every one, weak = the weak ones) and verify.graph_weak (`order`), the graph of the odometry, the earlier
+    closures (src, dst, relative) and these (check_with). order together: one graph judges them all; after:
+    the strong ones first, then the weak ones against every closure kept so far taken as an inlier, and only
+    where the odometry or those closures tie their frames (tied_by): a cluster of wrong weak pairs that agree
+    with each other can then neither outvote the right ones nor join stretches nothing else joins."""
+    earlier_src, earlier_dst, earlier_relative = earlier
+
+    def judged(closures: np.ndarray, trusted: np.ndarray | None = None) -> np.ndarray:
+        held = np.flatnonzero(trusted) if trusted is not None else np.zeros(0, dtype=np.int64)
+        now = np.flatnonzero(closures & ~trusted) if trusted is not None else np.flatnonzero(closures)
+        rows = np.r_[held, now]
+        src, dst = np.r_[earlier_src, pairs[rows, 0]], np.r_[earlier_dst, pairs[rows, 1]]
+        known = None if trusted is None else np.arange(len(src)) < len(earlier_src) + len(held)
+        kept = np.zeros(len(closures), dtype=bool)
+        if len(now):
+            relative = np.concatenate([earlier_relative, poses[rows]])
+            kept[now] = check_with(settings, odometry, gaps, runs, src, dst, relative, dof=3,
+                                   trusted=known)[len(src) - len(now):]
+        if trusted is not None and len(now):
+            kept[now] &= tied_by(odometry_segments(runs, gaps), pairs[now, 0], pairs[now, 1], src[known], dst[known])
+        return kept
+
+    strong, weak = np.asarray(strong, dtype=bool), np.asarray(weak, dtype=bool)
+    if order == "together":
+        kept = judged(strong | weak)
+        return ((kept & strong) if check == "all" else strong) | (weak & kept)
+    kept_strong = judged(strong) if check == "all" else strong.copy()
+    return kept_strong | (judged(weak, trusted=kept_strong) if weak.any() else np.zeros_like(weak))
+
+
+def tied_by(segments: np.ndarray, src: np.ndarray, dst: np.ndarray, by_src: np.ndarray, by_dst: np.ndarray
+            ) -> np.ndarray:
+    """(K,) bool: pairs (src, dst) whose frames lie in one unbroken stretch of the odometry (segments (N,), one
+    id per stretch, odometry_segments) or in stretches that the closures (by_src, by_dst) join, directly or
+    through others: only there can the motion and those closures check a pair."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    _, segment = np.unique(np.asarray(segments), return_inverse=True)
+    a, b = segment[np.asarray(by_src, dtype=np.int64)], segment[np.asarray(by_dst, dtype=np.int64)]
+    count = int(segment.max()) + 1 if len(segment) else 0
+    _, component = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(count, count)), directed=False)
+    return component[segment[np.asarray(src, dtype=np.int64)]] == component[segment[np.asarray(dst, dtype=np.int64)]]
 
 
 # --------------------------------------------------------------------------------------------------
