@@ -399,6 +399,26 @@ def _corr_query(state, i: int):
     return state["fields"][key]
 
 
+def graph_keeps(state, pairs: np.ndarray, transform: np.ndarray, strong: np.ndarray, weak: np.ndarray,
+                check: str, order: str) -> np.ndarray:
+    """(P,) bool: the pairs, strong or weak, that the robust pose graph accepts, as verify.graph_keeps does in a
+    run's first epoch (posegraph.keep_pairs): the odometry chained from the temporal links (what the run knows,
+    not the corrected poses), no earlier closures, the consistency stage's default method and noise settings."""
+    from pipeline.plan import SEED_CHECK_KEYS
+    from schemas.config import ConsistencyConfig
+    from stages.geometry import correlative as co
+    from stages.geometry.posegraph import chain_odometry, keep_pairs
+
+    n = len(state["scans"])
+    links = np.stack([co.to_4x4(link) for link in state["links"]]) if len(state["links"]) else np.zeros((0, 4, 4))
+    runs = np.zeros(n, np.int64)
+    odometry, gaps = chain_odometry(n, np.arange(n - 1), np.arange(1, n), links, state["link_ok"], runs=runs,
+                                    max_gap=n)
+    settings = ConsistencyConfig().model_dump(include=SEED_CHECK_KEYS)
+    earlier = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4)))
+    return keep_pairs(settings, odometry, gaps, runs, earlier, pairs, transform, strong, weak, check, order)
+
+
 def _value(res: dict, key: str) -> float:
     """A check result's score: likelihood, score (share within inlier_distance) or margin = likelihood minus
     the likelihood at the best other pose (what verify scores under the null rule, paircheck2d.submap_score)."""
@@ -461,7 +481,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                       false_accept_rate: float | None = None, link_min: float | None = None,
                       radius: float | None = None, max_frames: int | None = None, null_pairs: int | None = None,
                       score_key: str | None = None, query: str = "submap", params: dict | None = None,
-                      symmetric: bool = False, link_handling: bool = True) -> dict:
+                      symmetric: bool = False, link_handling: bool = True,
+                      weak_false_accept_rate: float | None = None, graph_weak: str | None = None) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
@@ -522,7 +543,9 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     accepted = ok & (score > threshold)
     extra = {}
     if null == "mirror":  # verify.graph_check's weak pairs: above the far half's threshold, for the pose graph to judge
-        extra["threshold_far_half"] = round(quantile(null_scores[far_apart(sample, NULL_NEAR_WINDOW)]), 4)
+        far_scores = null_scores[far_apart(sample, NULL_NEAR_WINDOW)]
+        weak_rate = defaults.graph_false_accept_rate if weak_false_accept_rate is None else weak_false_accept_rate
+        extra["threshold_far_half"] = round(float(np.quantile(far_scores, 1.0 - weak_rate)), 4)
         extra["above_far_half"] = ok & (score > extra["threshold_far_half"])
     if score_key == "both":
         null_lik = np.array([_value(r, "likelihood") for r in null_res])
@@ -532,20 +555,29 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                  "null_quantiles_likelihood": np.round(np.quantile(null_lik, [0.5, 0.9, 0.99, 1.0]), 4).tolist()}
     matched = np.stack([r["transform"] for r in res])
     transform = matched.copy()
+    # verify.graph_check: the weak pairs (over the far half's threshold, under the null's) go to the pose graph too
+    graph = defaults.graph_check if "above_far_half" in extra and score_key == "margin" else "off"
+    graph_weak = defaults.graph_weak if graph_weak is None else graph_weak
+    weak = extra["above_far_half"] & ~accepted if graph != "off" else np.zeros_like(accepted)
     t0, polish_s, polished = time.perf_counter(), 0.0, 0
     if defaults.polish_poses and query == "submap" and not symmetric:  # as verify: submap against submap
         from types import SimpleNamespace
 
         from stages.geometry.paircheck2d import polish_poses, slide_check
 
-        rows = np.flatnonzero(accepted)
+        rows = np.flatnonzero(accepted | weak)
         store = SimpleNamespace(frame=lambda i: _corr_submap(state, i), params=state["p"])
         transform[rows] = polish_poses(store, pairs[rows], transform[rows])
         polish_s, polished = time.perf_counter() - t0, len(rows)
         if defaults.slide_window > state["p"].window:  # as verify: a pair that fits better beyond the window fails
             slid, _, _ = slide_check(store, pairs[rows], transform[rows], defaults.slide_window, defaults.slide_margin)
-            accepted[rows[slid]] = False
-            extra["rejected_slid"] = int(slid.sum())
+            extra["rejected_slid"] = int((slid & accepted[rows]).sum())
+            accepted[rows[slid]], weak[rows[slid]] = False, False
+    if graph != "off":
+        t0 = time.perf_counter()
+        extra["graph_accepted"] = graph_keeps(state, pairs, transform, accepted, weak, graph, graph_weak)
+        extra["graph"], extra["graph_weak"] = graph, graph_weak
+        extra["graph_s"] = round(time.perf_counter() - t0, 2)
     reasons = {}
     for r in res:
         if not r["ok"]:
@@ -619,6 +651,16 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
         row["threshold_far_half"] = res["threshold_far_half"]
         for name_, sel in (("true", label), ("false", kind == "false"), ("hard_false", kind == "hard")):
             row[f"{name_}_above_far_half"] = round(float(res["above_far_half"][sel].mean()), 4)
+    if "graph_accepted" in res:  # the default decision: the matcher's pairs and the weak ones, as the graph keeps them
+        graph_true = res["graph_accepted"] & label
+        row["graph"], row["graph_weak"], row["graph_s"] = res["graph"], res["graph_weak"], res["graph_s"]
+        for name_, sel in (("true", label), ("false", kind == "false"), ("hard_false", kind == "hard")):
+            row[f"graph_{name_}_accepted"] = round(float(res["graph_accepted"][sel].mean()), 4)
+        row["graph_accepted_true_pose_ok"] = round(float(pose_ok[graph_true].mean()), 4) if graph_true.any() else None
+        row["graph_accepted_true_pose_ok_trusted"] = (round(float(pose_ok[graph_true & trusted].mean()), 4)
+                                                      if (graph_true & trusted).any() else None)
+        row["graph_accepted_true_within_1m"] = (round(float((t_err[graph_true] <= 1.0).mean()), 4)
+                                                if graph_true.any() else None)
     if "rejected_slid" in res:  # verify.slide_window
         row["rejected_slid"] = res["rejected_slid"]
     if "transform_matched" in res:  # before verify.polish_poses
@@ -644,6 +686,10 @@ def main(argv=None) -> None:
     parser.add_argument("--null", default=None, help="correlative: empirical null (mirror | far | mirror-bench; "
                         "default verify.null)")
     parser.add_argument("--far", type=float, default=None, help="correlative: false_accept_rate (default verify's)")
+    parser.add_argument("--weak-far", type=float, default=None, help="correlative: the weak tier's false_accept_rate "
+                        "on the null's far half (default verify's)")
+    parser.add_argument("--graph-weak", default=None, help="correlative: together | after (verify.graph_weak; "
+                        "default verify's)")
     parser.add_argument("--score", default=None, help="correlative: likelihood | margin | both (margin "
                         "and likelihood each above its null quantile; default verify.null_score)")
     parser.add_argument("--scan-links", action="store_true", help="correlative: submaps chained along the "
@@ -661,6 +707,7 @@ def main(argv=None) -> None:
         points, poses = parse_log(DATA / f"{log}-corrected.log.gz")
         for name in args.checks.split(","):
             kwargs = ({"null": args.null, "false_accept_rate": args.far, "link_handling": not args.scan_links,
+                       "weak_false_accept_rate": args.weak_far, "graph_weak": args.graph_weak,
                        **({"score_key": args.score} if args.score else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag
