@@ -400,7 +400,7 @@ def _corr_query(state, i: int):
 
 
 def graph_keeps(state, pairs: np.ndarray, transform: np.ndarray, strong: np.ndarray, weak: np.ndarray,
-                check: str, order: str) -> np.ndarray:
+                check: str, order: str, max_gaps: int) -> np.ndarray:
     """(P,) bool: the pairs, strong or weak, that the robust pose graph accepts, as verify.graph_keeps does in a
     run's first epoch (posegraph.keep_pairs): the odometry chained from the temporal links (what the run knows,
     not the corrected poses), no earlier closures, the consistency stage's default method and noise settings."""
@@ -416,7 +416,7 @@ def graph_keeps(state, pairs: np.ndarray, transform: np.ndarray, strong: np.ndar
                                     max_gap=n)
     settings = ConsistencyConfig().model_dump(include=SEED_CHECK_KEYS)
     earlier = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4)))
-    return keep_pairs(settings, odometry, gaps, runs, earlier, pairs, transform, strong, weak, check, order)
+    return keep_pairs(settings, odometry, gaps, runs, earlier, pairs, transform, strong, weak, check, order, max_gaps)
 
 
 def _value(res: dict, key: str) -> float:
@@ -482,7 +482,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                       radius: float | None = None, max_frames: int | None = None, null_pairs: int | None = None,
                       score_key: str | None = None, query: str = "submap", params: dict | None = None,
                       symmetric: bool = False, link_handling: bool = True,
-                      weak_false_accept_rate: float | None = None, graph_weak: str | None = None) -> dict:
+                      weak_false_accept_rate: float | None = None, graph_weak: str | None = None,
+                      graph_max_gaps: int | None = None) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
@@ -575,8 +576,9 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
             accepted[rows[slid]], weak[rows[slid]] = False, False
     if graph != "off":
         t0 = time.perf_counter()
-        extra["graph_accepted"] = graph_keeps(state, pairs, transform, accepted, weak, graph, graph_weak)
-        extra["graph"], extra["graph_weak"] = graph, graph_weak
+        max_gaps = defaults.graph_weak_max_gaps if graph_max_gaps is None else graph_max_gaps
+        extra["graph_accepted"] = graph_keeps(state, pairs, transform, accepted, weak, graph, graph_weak, max_gaps)
+        extra["graph"], extra["graph_weak"], extra["graph_max_gaps"] = graph, graph_weak, max_gaps
         extra["graph_s"] = round(time.perf_counter() - t0, 2)
     reasons = {}
     for r in res:
@@ -654,6 +656,7 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
     if "graph_accepted" in res:  # the default decision: the matcher's pairs and the weak ones, as the graph keeps them
         graph_true = res["graph_accepted"] & label
         row["graph"], row["graph_weak"], row["graph_s"] = res["graph"], res["graph_weak"], res["graph_s"]
+        row["graph_max_gaps"] = res["graph_max_gaps"]
         for name_, sel in (("true", label), ("false", kind == "false"), ("hard_false", kind == "hard")):
             row[f"graph_{name_}_accepted"] = round(float(res["graph_accepted"][sel].mean()), 4)
         row["graph_accepted_true_pose_ok"] = round(float(pose_ok[graph_true].mean()), 4) if graph_true.any() else None
@@ -690,6 +693,8 @@ def main(argv=None) -> None:
                         "on the null's far half (default verify's)")
     parser.add_argument("--graph-weak", default=None, help="correlative: together | after (verify.graph_weak; "
                         "default verify's)")
+    parser.add_argument("--max-gaps", type=int, default=None, help="correlative: verify.graph_weak_max_gaps "
+                        "(default verify's)")
     parser.add_argument("--score", default=None, help="correlative: likelihood | margin | both (margin "
                         "and likelihood each above its null quantile; default verify.null_score)")
     parser.add_argument("--scan-links", action="store_true", help="correlative: submaps chained along the "
@@ -708,6 +713,7 @@ def main(argv=None) -> None:
         for name in args.checks.split(","):
             kwargs = ({"null": args.null, "false_accept_rate": args.far, "link_handling": not args.scan_links,
                        "weak_false_accept_rate": args.weak_far, "graph_weak": args.graph_weak,
+                       "graph_max_gaps": args.max_gaps,
                        **({"score_key": args.score} if args.score else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag

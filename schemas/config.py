@@ -309,6 +309,10 @@ class VerifyConfig(Section):
         "far taken as an inlier, and only where the odometry or those closures tie the pair's frames: weak pairs "
         "can neither outvote the others nor join stretches of odometry (cut by failed links) alone "
         "(freiburg-campus at graph_false_accept_rate 0.02 with together: 38 closures 195 m off kept, README)")
+    graph_weak_max_gaps: int = Field(1, ge=0, description="graph_weak after: a weak pair whose frames at most this "
+                                     "many failed links separate (in one run) counts as tied by the odometry: the "
+                                     "pairs that cross a lone failed link check each other through the motion on "
+                                     "either side, stretches cut by many float (README)")
     prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "

@@ -160,7 +160,8 @@ WEAK_INCONSISTENT = f"below threshold; above the far null's, but {INCONSISTENT}"
 
 
 def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray,
-                weak: np.ndarray | None = None, graph_check: str = "all", graph_weak: str = "together") -> np.ndarray:
+                weak: np.ndarray | None = None, graph_check: str = "all", graph_weak: str = "together",
+                max_gaps: int = 0) -> np.ndarray:
     """(K,) bool: which of the pairs, strong or weak, the robust pose graph accepts (verify.graph_check and
     graph_weak, posegraph.keep_pairs), the graph of the odometry (consistency.odometry), the closures accepted
     in earlier epochs and these. A margin that a mirrored corridor reaches cannot tell one corridor from a
@@ -174,7 +175,8 @@ def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: 
                                     check["min_fitness"])
     earlier = accepted_closures(load_labels(inputs["labels"])[1])
     weak = np.zeros(len(strong), dtype=bool) if weak is None else weak
-    return keep_pairs(check, odometry, gaps, runs, earlier, pairs, poses, strong, weak, graph_check, graph_weak)
+    return keep_pairs(check, odometry, gaps, runs, earlier, pairs, poses, strong, weak, graph_check, graph_weak,
+                      max_gaps)
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
@@ -252,7 +254,8 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                                              cfg["slide_margin"], env.executor)
             accepted, weak = accepted & kept, weak & kept
         if weak.any() or (graph == "all" and accepted.any()):
-            kept = graph_keeps(conf["closure_check"], inputs, pairs, poses, accepted, weak, graph, cfg["graph_weak"])
+            kept = graph_keeps(conf["closure_check"], inputs, pairs, poses, accepted, weak, graph, cfg["graph_weak"],
+                               cfg["graph_weak_max_gaps"])
             refused = accepted & ~kept
             why[refused] = INCONSISTENT
             why[weak & ~kept] = WEAK_INCONSISTENT

@@ -9,7 +9,8 @@ import pytest
 pytest.importorskip("gtsam")
 
 from stages.geometry.posegraph import (Noise, ate_rigid, chain_odometry, check_closures, max_clique,  # noqa: E402
-                                       pairwise_consistency, planarise, relative_to_first, se2, tied_by)
+                                       pairwise_consistency, odometry_segments, planarise, relative_to_first, se2,
+                                       tied_by)
 
 
 def _inv(T):
@@ -239,3 +240,16 @@ def test_tied_by_joins_stretches_of_odometry_through_closures():
     assert tied_by(segments, src, dst, np.array([4]), np.array([5])).tolist() == [True, True, False, False]
     assert tied_by(segments, src, dst, np.array([4, 9]), np.array([5, 10])).tolist() == [True, True, True, False]
     assert tied_by(segments, src, dst, np.zeros(0, int), np.zeros(0, int)).tolist() == [True, False, False, False]
+
+
+def test_tied_by_counts_failed_links_within_a_run_but_never_across_runs():
+    runs = np.repeat([0, 1], 10)
+    gaps = np.zeros(20, dtype=bool)
+    gaps[[3, 6, 14]] = True  # run 0: stretches 0-2, 3-5, 6-9; run 1: 10-13, 14-19
+    segments = odometry_segments(runs, gaps)
+    src, dst = np.array([1, 1, 12, 9]), np.array([4, 7, 15, 10])  # 1 gap, 2 gaps, 1 gap, the next run
+    none = np.zeros(0, int)
+    assert tied_by(segments, src, dst, none, none).tolist() == [False, False, False, False]
+    assert tied_by(segments, src, dst, none, none, max_gaps=1).tolist() == [True, False, True, False]
+    assert tied_by(segments, src, dst, none, none, max_gaps=2).tolist() == [True, True, True, False]
+    assert tied_by(segments, src, dst, none, none, max_gaps=10 ** 6).tolist() == [True, True, True, False]

@@ -497,14 +497,15 @@ def check_with(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
 
 def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.ndarray, earlier: tuple,
                pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray, weak: np.ndarray, check: str = "all",
-               order: str = "together") -> np.ndarray:
+               order: str = "together", max_gaps: int = 0) -> np.ndarray:
     """(K,) bool: which of the pairs (K, 2) with relative poses (K, 4, 4), strong (over the null's threshold) or
     weak (only over its far half's), are accepted under verify.graph_check (`check`: all = the graph must keep
     every one, weak = the weak ones) and verify.graph_weak (`order`), the graph of the odometry, the earlier
     closures (src, dst, relative) and these (check_with). order together: one graph judges them all; after:
     the strong ones first, then the weak ones against every closure kept so far taken as an inlier, and only
     where the odometry or those closures tie their frames (tied_by): a cluster of wrong weak pairs that agree
-    with each other can then neither outvote the right ones nor join stretches nothing else joins."""
+    with each other can then neither outvote the right ones nor join stretches nothing else joins; max_gaps:
+    as tied_by."""
     earlier_src, earlier_dst, earlier_relative = earlier
 
     def judged(closures: np.ndarray, trusted: np.ndarray | None = None) -> np.ndarray:
@@ -519,7 +520,8 @@ def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
             kept[now] = check_with(settings, odometry, gaps, runs, src, dst, relative, dof=3,
                                    trusted=known)[len(src) - len(now):]
         if trusted is not None and len(now):
-            kept[now] &= tied_by(odometry_segments(runs, gaps), pairs[now, 0], pairs[now, 1], src[known], dst[known])
+            kept[now] &= tied_by(odometry_segments(runs, gaps), pairs[now, 0], pairs[now, 1], src[known], dst[known],
+                                 max_gaps)
         return kept
 
     strong, weak = np.asarray(strong, dtype=bool), np.asarray(weak, dtype=bool)
@@ -530,11 +532,14 @@ def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
     return kept_strong | (judged(weak, trusted=kept_strong) if weak.any() else np.zeros_like(weak))
 
 
-def tied_by(segments: np.ndarray, src: np.ndarray, dst: np.ndarray, by_src: np.ndarray, by_dst: np.ndarray
-            ) -> np.ndarray:
+def tied_by(segments: np.ndarray, src: np.ndarray, dst: np.ndarray, by_src: np.ndarray, by_dst: np.ndarray,
+            max_gaps: int = 0) -> np.ndarray:
     """(K,) bool: pairs (src, dst) whose frames lie in one unbroken stretch of the odometry (segments (N,), one
-    id per stretch, odometry_segments) or in stretches that the closures (by_src, by_dst) join, directly or
-    through others: only there can the motion and those closures check a pair."""
+    id per stretch, odometry_segments), or in one run with at most max_gaps failed links between them, or in
+    stretches that the closures (by_src, by_dst) join, directly or through others: only there can the motion
+    and those closures check a pair. Across a few failed links the pairs that cross them still check each
+    other through the odometry on either side (aces' pair bench: 199 right pairs cross its one failed link,
+    none of them tied otherwise); across many the stretches float (freiburg-campus: its wrong clusters cross 5 or more)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -542,7 +547,10 @@ def tied_by(segments: np.ndarray, src: np.ndarray, dst: np.ndarray, by_src: np.n
     a, b = segment[np.asarray(by_src, dtype=np.int64)], segment[np.asarray(by_dst, dtype=np.int64)]
     count = int(segment.max()) + 1 if len(segment) else 0
     _, component = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(count, count)), directed=False)
-    return component[segment[np.asarray(src, dtype=np.int64)]] == component[segment[np.asarray(dst, dtype=np.int64)]]
+    src, dst = np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64)
+    # odometry_segments numbers a run's stretches one per failed link, and runs farther apart than any gap count
+    few_gaps = np.abs(np.asarray(segments)[dst] - np.asarray(segments)[src]) <= min(max_gaps, len(segments))
+    return few_gaps | (component[segment[src]] == component[segment[dst]])
 
 
 # --------------------------------------------------------------------------------------------------
