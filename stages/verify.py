@@ -13,7 +13,7 @@ from stages.geometry.paircheck2d import (PlanarStore, failure_warning, null_rule
                                          slide_check, uses_correlative, with_relative_poses)
 from stages.geometry.se3 import planar_pose_error
 
-VERSION = 11  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+VERSION = 12  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
 # 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
 # earlier epochs' accepted pairs compete for the closest pair of a frame; 6: 3D LiDAR pairs registered against the
@@ -22,7 +22,8 @@ VERSION = 11  # 2: 2D laser scans checked by the correlative matcher against sub
 # their agreement with the predicted pose (verify.prior_check); 9: accepted 2D laser pairs' poses polished at one
 # voxel's precision (verify.polish_poses); 10: accepted 2D laser pairs that fit better beyond the search window
 # rejected (verify.slide_window); 11: 2D laser pairs between the null's threshold and its far half's accepted when the
-# robust pose graph keeps them (verify.graph_check)
+# robust pose graph keeps them (verify.graph_check); 12: weak pairs refused because nothing ties their frames say
+# so (WEAK_UNTIED, manifest weak_untied)
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -157,13 +158,15 @@ def _reject_slid(store: PlanarStore, table: pa.Table, pairs: np.ndarray, poses: 
 
 INCONSISTENT = "not consistent with the motion and the other closures"
 WEAK_INCONSISTENT = f"below threshold; above the far null's, but {INCONSISTENT}"
+WEAK_UNTIED = ("below threshold; above the far null's, but nothing ties its frames (failed temporal links "
+               "between them, no closure across: verify.graph_weak_max_gaps)")
 
 
 def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray,
                 weak: np.ndarray | None = None, graph_check: str = "all", graph_weak: str = "together",
-                max_gaps: int = 0) -> np.ndarray:
+                max_gaps: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(K,) bool: which of the pairs, strong or weak, the robust pose graph accepts (verify.graph_check and
-    graph_weak, posegraph.keep_pairs), the graph of the odometry (consistency.odometry), the closures accepted
+    graph_weak, posegraph.keep_pairs; and (K,) the weak pairs refused only because nothing ties them), the graph of the odometry (consistency.odometry), the closures accepted
     in earlier epochs and these. A margin that a mirrored corridor reaches cannot tell one corridor from a
     look-alike; the motion between the closures can."""
     from stages.geometry.posegraph import keep_pairs
@@ -254,16 +257,17 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
                                              cfg["slide_margin"], env.executor)
             accepted, weak = accepted & kept, weak & kept
         if weak.any() or (graph == "all" and accepted.any()):
-            kept = graph_keeps(conf["closure_check"], inputs, pairs, poses, accepted, weak, graph, cfg["graph_weak"],
-                               cfg["graph_weak_max_gaps"])
+            kept, untied = graph_keeps(conf["closure_check"], inputs, pairs, poses, accepted, weak, graph,
+                                       cfg["graph_weak"], cfg["graph_weak_max_gaps"])
             refused = accepted & ~kept
             why[refused] = INCONSISTENT
             why[weak & ~kept] = WEAK_INCONSISTENT
+            why[weak & untied] = WEAK_UNTIED
             why[weak & kept] = ""
             accepted = kept
-            graph_refused = int(refused.sum())
+            graph_refused, weak_untied = int(refused.sum()), int((weak & untied).sum())
         else:
-            graph_refused = 0
+            graph_refused = weak_untied = 0
         if planar:
             table = table.append_column("weak", pa.array(weak))
     reasons = np.array(table.column("reason").to_pylist(), dtype=object)
@@ -291,6 +295,6 @@ def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:
             **({"poses_polished": polished} if planar and cfg["polish_poses"] else {}),
             **({"rejected_slid": slid} if slide else {}),
             **({"weak_pairs": int(weak.sum()), "weak_confirmed": int((weak & accepted).sum()),
-                "graph_refused": graph_refused} if planar else {}),
+                "graph_refused": graph_refused, "weak_untied": weak_untied} if planar else {}),
             "unscorable": counts, "frames_unverifiable": int(len(touched) - len(scored)),
             "pairs_per_s": None if env.elapsed() == 0 else round(len(src) / env.elapsed(), 1)}

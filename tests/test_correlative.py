@@ -514,7 +514,7 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     wrong = np.array([1, 4, 7]) % len(rows)
     true_poses[wrong[:2], :3, 3] += true_poses[wrong[:2], :3, 0] * 4.0
     true_poses[wrong[2], :2, :2] *= -1.0
-    confirmed = verify.graph_keeps(check, inputs, pairs[rows], true_poses, np.ones(len(rows), bool))
+    confirmed, _ = verify.graph_keeps(check, inputs, pairs[rows], true_poses, np.ones(len(rows), bool))
     assert not confirmed[wrong].any() and np.delete(confirmed, wrong).all()
     # graph_check = all: the pairs above the threshold must be kept by the graph too
     every_out = tmp_path / "ver_all"
@@ -536,7 +536,9 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     weak_after = after_table.weak.values
     assert (weak_after == weak).all() and after["weak_pairs"] == weak.sum()
     refused_weak = weak_after & ~after_table.accepted.values
-    assert (after_table.reason.values[refused_weak] == verify.WEAK_INCONSISTENT).all()
+    untied = after_table.reason.values == verify.WEAK_UNTIED
+    assert np.isin(after_table.reason.values[refused_weak], [verify.WEAK_INCONSISTENT, verify.WEAK_UNTIED]).all()
+    assert not (untied & ~refused_weak).any() and after["weak_untied"] == untied.sum()
     assert pose_ok[after_table.accepted.values].all()
 
 

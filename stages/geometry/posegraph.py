@@ -497,16 +497,18 @@ def check_with(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
 
 def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.ndarray, earlier: tuple,
                pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray, weak: np.ndarray, check: str = "all",
-               order: str = "together", max_gaps: int = 0) -> np.ndarray:
-    """(K,) bool: which of the pairs (K, 2) with relative poses (K, 4, 4), strong (over the null's threshold) or
+               order: str = "together", max_gaps: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(K,) bool, (K,) bool: which of the pairs (K, 2) with relative poses (K, 4, 4), strong (over the null's threshold) or
     weak (only over its far half's), are accepted under verify.graph_check (`check`: all = the graph must keep
     every one, weak = the weak ones) and verify.graph_weak (`order`), the graph of the odometry, the earlier
     closures (src, dst, relative) and these (check_with). order together: one graph judges them all; after:
     the strong ones first, then the weak ones against every closure kept so far taken as an inlier, and only
     where the odometry or those closures tie their frames (tied_by): a cluster of wrong weak pairs that agree
     with each other can then neither outvote the right ones nor join stretches nothing else joins; max_gaps:
-    as tied_by."""
+    as tied_by. The second array: the weak pairs the graph did not contradict but refused because nothing ties
+    their frames (after only)."""
     earlier_src, earlier_dst, earlier_relative = earlier
+    untied = np.zeros(len(strong), dtype=bool)
 
     def judged(closures: np.ndarray, trusted: np.ndarray | None = None) -> np.ndarray:
         held = np.flatnonzero(trusted) if trusted is not None else np.zeros(0, dtype=np.int64)
@@ -520,16 +522,18 @@ def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
             kept[now] = check_with(settings, odometry, gaps, runs, src, dst, relative, dof=3,
                                    trusted=known)[len(src) - len(now):]
         if trusted is not None and len(now):
-            kept[now] &= tied_by(odometry_segments(runs, gaps), pairs[now, 0], pairs[now, 1], src[known], dst[known],
-                                 max_gaps)
+            tied = tied_by(odometry_segments(runs, gaps), pairs[now, 0], pairs[now, 1], src[known], dst[known],
+                           max_gaps)
+            untied[now] = kept[now] & ~tied
+            kept[now] &= tied
         return kept
 
     strong, weak = np.asarray(strong, dtype=bool), np.asarray(weak, dtype=bool)
     if order == "together":
         kept = judged(strong | weak)
-        return ((kept & strong) if check == "all" else strong) | (weak & kept)
+        return ((kept & strong) if check == "all" else strong) | (weak & kept), untied
     kept_strong = judged(strong) if check == "all" else strong.copy()
-    return kept_strong | (judged(weak, trusted=kept_strong) if weak.any() else np.zeros_like(weak))
+    return kept_strong | (judged(weak, trusted=kept_strong) if weak.any() else np.zeros_like(weak)), untied
 
 
 def tied_by(segments: np.ndarray, src: np.ndarray, dst: np.ndarray, by_src: np.ndarray, by_dst: np.ndarray,
@@ -539,7 +543,8 @@ def tied_by(segments: np.ndarray, src: np.ndarray, dst: np.ndarray, by_src: np.n
     stretches that the closures (by_src, by_dst) join, directly or through others: only there can the motion
     and those closures check a pair. Across a few failed links the pairs that cross them still check each
     other through the odometry on either side (aces' pair bench: 199 right pairs cross its one failed link,
-    none of them tied otherwise); across many the stretches float (freiburg-campus: its wrong clusters cross 5 or more)."""
+    none of them tied otherwise); across many the stretches float (freiburg-campus: its wrong clusters cross 5
+    or more)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
