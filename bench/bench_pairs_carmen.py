@@ -489,7 +489,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
     from schemas.config import VerifyConfig
-    from stages.geometry.paircheck2d import LINK_MIN_SCORE, NULL_NEAR_WINDOW, NULL_SEED, far_apart, null_pairs as make_null
+    from stages.geometry.paircheck2d import (LINK_MIN_SCORE, NULL_NEAR_WINDOW, NULL_SEED, far_apart, null_threshold,
+                                             null_pairs as make_null)
 
     defaults = VerifyConfig()
     score_key = defaults.null_score if score_key is None else score_key
@@ -532,14 +533,11 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
         null_in = np.concatenate([sample, np.zeros((len(sample), 1), np.int64)], axis=1)
     null_res = _run_chunks(_corr_chunk, state, null_in, workers)
 
-    def quantile(values: np.ndarray) -> float:
-        return float(np.quantile(values, 1.0 - false_accept_rate)) if len(values) else float("inf")
-
     # both (verify.null_score = both): the margin is the score (ROC AUC) and the likelihood a second test,
     # each against its own null quantile
     first = "margin" if score_key == "both" else score_key
     null_scores = np.array([_value(r, first) for r in null_res])
-    threshold = quantile(null_scores)
+    threshold = null_threshold(null_scores, false_accept_rate)
     ok = np.array([r["ok"] for r in res])
     score = np.array([_value(r, first) for r in res])
     accepted = ok & (score > threshold)
@@ -547,11 +545,11 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     if null == "mirror":  # verify.graph_check's weak pairs: above the far half's threshold, for the pose graph to judge
         far_scores = null_scores[far_apart(sample, NULL_NEAR_WINDOW)]
         weak_rate = defaults.graph_false_accept_rate if weak_false_accept_rate is None else weak_false_accept_rate
-        extra["threshold_far_half"] = round(float(np.quantile(far_scores, 1.0 - weak_rate)), 4)
+        extra["threshold_far_half"] = round(null_threshold(far_scores, weak_rate), 4)
         extra["above_far_half"] = ok & (score > extra["threshold_far_half"])
     if score_key == "both":
         null_lik = np.array([_value(r, "likelihood") for r in null_res])
-        likelihood_threshold = quantile(null_lik)
+        likelihood_threshold = null_threshold(null_lik, false_accept_rate)
         accepted &= np.array([_value(r, "likelihood") for r in res]) > likelihood_threshold
         extra = {"threshold_likelihood": round(likelihood_threshold, 4),
                  "null_quantiles_likelihood": np.round(np.quantile(null_lik, [0.5, 0.9, 0.99, 1.0]), 4).tolist()}

@@ -165,10 +165,11 @@ WEAK_UNTIED = ("below threshold; above the far null's, but nothing ties its fram
 def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray,
                 weak: np.ndarray | None = None, graph_check: str = "all", graph_weak: str = "together",
                 max_gaps: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """(K,) bool: which of the pairs, strong or weak, the robust pose graph accepts (verify.graph_check and
-    graph_weak, posegraph.keep_pairs; and (K,) the weak pairs refused only because nothing ties them), the graph of the odometry (consistency.odometry), the closures accepted
-    in earlier epochs and these. A margin that a mirrored corridor reaches cannot tell one corridor from a
-    look-alike; the motion between the closures can."""
+    """(K,) bool, (K,) bool: which of the pairs, strong or weak, the robust pose graph accepts (verify.graph_check
+    and graph_weak, posegraph.keep_pairs), the graph of the odometry (consistency.odometry), the closures
+    accepted in earlier epochs and these; and the weak pairs refused only because nothing ties their frames. A
+    margin that a mirrored corridor reaches cannot tell one corridor from a look-alike; the motion between the
+    closures can."""
     from stages.geometry.posegraph import keep_pairs
     from stages.io.odometry import odometry_of
     from stages.learning.labels import accepted_closures, load_labels

@@ -256,6 +256,8 @@ def test_tied_by_counts_failed_links_within_a_run_but_never_across_runs():
 
 
 def test_keep_pairs_refuses_weak_pairs_across_a_gap_as_untied_unless_max_gaps_allows():
+    from pipeline.plan import SEED_CHECK_KEYS
+    from schemas.config import ConsistencyConfig
     from stages.geometry.posegraph import keep_pairs
 
     # out along x and back 1 m to the side: frames 0-9 out, 10-19 back; the link into frame 14 failed
@@ -269,9 +271,6 @@ def test_keep_pairs_refuses_weak_pairs_across_a_gap_as_untied_unless_max_gaps_al
     odometry[14:] = truth[13] @ np.linalg.inv(truth[14]) @ truth[14:]  # the chain repeats the pose at the gap
     pairs = np.array([[2, 17], [3, 16], [1, 18]])  # across the gap, the same places
     relative = np.linalg.inv(truth[pairs[:, 0]]) @ truth[pairs[:, 1]]
-    from pipeline.plan import SEED_CHECK_KEYS
-    from schemas.config import ConsistencyConfig
-
     settings = ConsistencyConfig().model_dump(include=SEED_CHECK_KEYS)  # the consistency stage's defaults
     earlier = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4)))
     none, weak, runs = np.zeros(3, dtype=bool), np.ones(3, dtype=bool), np.zeros(20, np.int64)

@@ -498,15 +498,15 @@ def check_with(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
 def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.ndarray, earlier: tuple,
                pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray, weak: np.ndarray, check: str = "all",
                order: str = "together", max_gaps: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """(K,) bool, (K,) bool: which of the pairs (K, 2) with relative poses (K, 4, 4), strong (over the null's threshold) or
-    weak (only over its far half's), are accepted under verify.graph_check (`check`: all = the graph must keep
-    every one, weak = the weak ones) and verify.graph_weak (`order`), the graph of the odometry, the earlier
-    closures (src, dst, relative) and these (check_with). order together: one graph judges them all; after:
-    the strong ones first, then the weak ones against every closure kept so far taken as an inlier, and only
-    where the odometry or those closures tie their frames (tied_by): a cluster of wrong weak pairs that agree
-    with each other can then neither outvote the right ones nor join stretches nothing else joins; max_gaps:
-    as tied_by. The second array: the weak pairs the graph did not contradict but refused because nothing ties
-    their frames (after only)."""
+    """(K,) bool, (K,) bool: which of the pairs (K, 2) with relative poses (K, 4, 4), strong (over the null's
+    threshold) or weak (only over its far half's), are accepted under verify.graph_check (`check`: all = the
+    graph must keep every one, weak = the weak ones) and verify.graph_weak (`order`), the graph of the
+    odometry, the earlier closures (src, dst, relative) and these (check_with). order together: one graph
+    judges them all; after: the strong ones first, then the weak ones against every closure kept so far taken
+    as an inlier, and only where the odometry or those closures tie their frames (tied_by): a cluster of wrong
+    weak pairs that agree with each other can then neither outvote the right ones nor join stretches nothing
+    else joins; max_gaps: as tied_by. The second array: the weak pairs the graph did not contradict but refused
+    because nothing ties their frames (after only)."""
     earlier_src, earlier_dst, earlier_relative = earlier
     untied = np.zeros(len(strong), dtype=bool)
 
