@@ -253,6 +253,9 @@ def test_tied_by_counts_failed_links_within_a_run_but_never_across_runs():
     assert tied_by(segments, src, dst, none, none, max_gaps=1).tolist() == [True, False, True, False]
     assert tied_by(segments, src, dst, none, none, max_gaps=2).tolist() == [True, True, True, False]
     assert tied_by(segments, src, dst, none, none, max_gaps=10 ** 6).tolist() == [True, True, True, False]
+    gaps[10] = True  # a run that starts with a failed link, its runs numbered against frame order: never tied
+    later_run_first = odometry_segments(1 - runs, gaps)
+    assert tied_by(later_run_first, src, dst, none, none, max_gaps=10 ** 6).tolist() == [True, True, True, False]
 
 
 def test_keep_pairs_refuses_weak_pairs_across_a_gap_as_untied_unless_max_gaps_allows():

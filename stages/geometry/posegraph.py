@@ -414,6 +414,13 @@ def odometry_segments(runs: np.ndarray, gaps: np.ndarray) -> np.ndarray:
     return runs * (len(runs) + 1) + np.cumsum(np.asarray(gaps, dtype=np.int64))
 
 
+def segment_run_and_gaps(segments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(run, failed links before the frame), each (N,), read back from odometry_segments' ids (at most N gaps,
+    so the count never reaches the next run's offset)."""
+    segments = np.asarray(segments, dtype=np.int64)
+    return np.divmod(segments, len(segments) + 1)
+
+
 def tied_to_a_neighbour(segments: np.ndarray) -> np.ndarray:
     """(N,) bool: frames whose odometry segment (segments (N,): one id per unbroken stretch of the chain) holds
     another frame. A frame alone in its segment floats in the pose graph: a closure to it passes any check."""
@@ -553,8 +560,8 @@ def tied_by(segments: np.ndarray, src: np.ndarray, dst: np.ndarray, by_src: np.n
     count = int(segment.max()) + 1 if len(segment) else 0
     _, component = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(count, count)), directed=False)
     src, dst = np.asarray(src, dtype=np.int64), np.asarray(dst, dtype=np.int64)
-    # odometry_segments numbers a run's stretches one per failed link, and runs farther apart than any gap count
-    few_gaps = np.abs(np.asarray(segments)[dst] - np.asarray(segments)[src]) <= min(max_gaps, len(segments))
+    run, gaps_before = segment_run_and_gaps(segments)
+    few_gaps = (run[src] == run[dst]) & (np.abs(gaps_before[dst] - gaps_before[src]) <= max_gaps)
     return few_gaps | (component[segment[src]] == component[segment[dst]])
 
 
