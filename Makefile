@@ -12,8 +12,9 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/tfvpr-pipeline demo
 
+# two pytest workers on two cores (at most four on larger machines): the end-to-end tests leave a core idle alone
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest -n auto --maxprocesses 4 --dist worksteal
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/run_all.py

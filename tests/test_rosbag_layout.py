@@ -154,7 +154,8 @@ def test_cli_topic_choice_inspect_and_bad_logs(carmen_bag, tmp_path):
 def test_whole_run_on_a_real_laser_log_bag(carmen_bag, tmp_path):
     run = tmp_path / "run"
     result = _cli("run", carmen_bag, "--out", run, "--epochs", "1", "--quiet", "--set", "ingest.lidar_points=256",
-                  "--set", "train.queries_per_batch=8", "--set", "run.torch_threads=1")
+                  "--set", "train.queries_per_batch=8", "--set", "run.torch_threads=1",
+                  "--set", "verify.planar_null_pairs=600")  # the bag's layout is under test, not the null's tail
     assert result.returncode == 0, result.stderr
     frames = pq.read_table(run / "export" / "frames.parquet")
     sources = frames["source"].to_pylist()
