@@ -368,14 +368,18 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
             "link_score": np.array([m["likelihood"] for m in found])}
 
 
-def _corr_submap(state, i: int) -> np.ndarray:
-    """Frame i's submap points, as calibrate writes them (cached per frame)."""
+def _corr_submap(state, i: int, radius: float | None = None, max_frames: int | None = None) -> np.ndarray:
+    """Frame i's submap points, as calibrate writes them (cached per frame); radius / max_frames other than the
+    state's: a second submap of the frame (the polish submaps)."""
     from stages.geometry.submaps import build_submap
 
-    key = ("submap", i)
+    radius = state["radius"] if radius is None else radius
+    max_frames = state["max_frames"] if max_frames is None else max_frames
+    key = ("submap", i) if (radius, max_frames) == (state["radius"], state["max_frames"]) else \
+        ("submap", i, radius, max_frames)
     if key not in state["fields"]:
         state["fields"][key], _ = build_submap(i, state["scans"], state["links"], state["link_ok"],
-                                               radius=state["radius"], max_frames=state["max_frames"],
+                                               radius=radius, max_frames=max_frames,
                                                voxel=state["derived"]["voxel"])
     return state["fields"][key]
 
@@ -453,6 +457,22 @@ def shared_view(state, poses: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     return out
 
 
+def both_ways_agree(state, pairs: np.ndarray, transform: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(P,) bool: for the pairs in rows, a's submap searched into b's finds the inverse of the pair's pose (b into
+    a) within POSE_OK_M / POSE_OK_DEG; False elsewhere."""
+    from stages.geometry import correlative as co
+
+    out = np.zeros(len(pairs), dtype=bool)
+    for k in np.flatnonzero(rows).tolist():
+        a, b = pairs[k]
+        back = co.match(_corr_query(state, a), _corr_field(state, b), state["p"])
+        if back["ok"]:
+            step = np.linalg.inv(transform[k]) @ np.linalg.inv(co.to_4x4(back["pose"]))
+            angle = abs(np.degrees(np.arctan2(step[1, 0], step[0, 0])))
+            out[k] = np.hypot(step[0, 3], step[1, 3]) <= POSE_OK_M and angle <= POSE_OK_DEG
+    return out
+
+
 def _corr_chunk(args) -> list[dict]:
     """Pairs (a, b): b's scan searched against a's submap (mirror: b's scan mirrored, the null)."""
     from stages.geometry import correlative as co
@@ -484,7 +504,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                       score_key: str | None = None, query: str = "submap", params: dict | None = None,
                       symmetric: bool = False, link_handling: bool = True,
                       weak_false_accept_rate: float | None = None, graph_weak: str | None = None,
-                      graph_max_gaps: int | None = None) -> dict:
+                      graph_max_gaps: int | None = None, polish_radius: float | None = None,
+                      polish_max_frames: int | None = None, both_ways: bool = False) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
@@ -566,7 +587,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
         from stages.geometry.paircheck2d import polish_poses, slide_check
 
         rows = np.flatnonzero(accepted | weak)
-        store = SimpleNamespace(frame=lambda i: _corr_submap(state, i), params=state["p"])
+        store = SimpleNamespace(frame=lambda i: _corr_submap(state, i, polish_radius, polish_max_frames),
+                                params=state["p"])
         transform[rows] = polish_poses(store, pairs[rows], transform[rows])
         polish_s, polished = time.perf_counter() - t0, len(rows)
         if defaults.slide_window > state["p"].window:  # as verify: a pair that fits better beyond the window fails
@@ -579,6 +601,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
         extra["graph_accepted"] = graph_keeps(state, pairs, transform, accepted, weak, graph, graph_weak, max_gaps)
         extra["graph"], extra["graph_weak"], extra["graph_max_gaps"] = graph, graph_weak, max_gaps
         extra["graph_s"] = round(time.perf_counter() - t0, 2)
+    if both_ways and "above_far_half" in extra:  # a diagnostic: do the pairs' two directions agree on the pose?
+        extra["both_ways_agree"] = both_ways_agree(state, pairs, transform, extra["above_far_half"])
     reasons = {}
     for r in res:
         if not r["ok"]:
@@ -663,6 +687,16 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
                                                       if (graph_true & trusted).any() else None)
         row["graph_accepted_true_within_1m"] = (round(float((t_err[graph_true] <= 1.0).mean()), 4)
                                                 if graph_true.any() else None)
+    if "both_ways_agree" in res:  # --both-ways: the weak true pairs, right or > 1 m off, and those that agree
+        weak_true = res["above_far_half"] & ~res["accepted"] & label
+        right, off = (t_err <= POSE_OK_M) & (r_err <= POSE_OK_DEG), t_err > 1.0
+        agree = res["both_ways_agree"]
+        row["both_ways"] = {"weak_true": int(weak_true.sum()), "right": int((weak_true & right).sum()),
+                            "off_1m": int((weak_true & off).sum()), "agree": int((weak_true & agree).sum()),
+                            "agree_right": int((weak_true & agree & right).sum()),
+                            "agree_off_1m": int((weak_true & agree & off).sum()),
+                            "weak_false_agree": int((res["above_far_half"] & ~res["accepted"] & ~label & agree).sum()),
+                            "weak_false": int((res["above_far_half"] & ~res["accepted"] & ~label).sum())}
     if "rejected_slid" in res:  # verify.slide_window
         row["rejected_slid"] = res["rejected_slid"]
     if "transform_matched" in res:  # before verify.polish_poses
@@ -698,6 +732,16 @@ def main(argv=None) -> None:
                         "and likelihood each above its null quantile; default verify.null_score)")
     parser.add_argument("--scan-links", action="store_true", help="correlative: submaps chained along the "
                         "scan-to-scan links alone (no repair, no step prior), as before 2026-12-23")
+    parser.add_argument("--radius", type=float, default=None, help="correlative: verify.submap_radius (default "
+                        "verify's)")
+    parser.add_argument("--max-frames", type=int, default=None, help="correlative: verify.submap_max_frames "
+                        "(default verify's)")
+    parser.add_argument("--polish-radius", type=float, default=None, help="correlative: submap radius of the "
+                        "pose polish (default: the deciding submaps')")
+    parser.add_argument("--polish-max-frames", type=int, default=None, help="correlative: submap frames of the "
+                        "pose polish (default: the deciding submaps')")
+    parser.add_argument("--both-ways", action="store_true", help="correlative: also search a's submap into b's "
+                        "for the pairs over the far half's threshold and count those whose two directions agree")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
     args = parser.parse_args(argv)
     if not DATA.is_dir():
@@ -712,7 +756,9 @@ def main(argv=None) -> None:
         for name in args.checks.split(","):
             kwargs = ({"null": args.null, "false_accept_rate": args.far, "link_handling": not args.scan_links,
                        "weak_false_accept_rate": args.weak_far, "graph_weak": args.graph_weak,
-                       "graph_max_gaps": args.max_gaps,
+                       "graph_max_gaps": args.max_gaps, "radius": args.radius, "max_frames": args.max_frames,
+                       "polish_radius": args.polish_radius, "polish_max_frames": args.polish_max_frames,
+                       "both_ways": args.both_ways,
                        **({"score_key": args.score} if args.score else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag
