@@ -326,12 +326,13 @@ def check_icp(points, poses, pairs, workers: int, derived: bool = False) -> dict
 
 
 def _corr_prepare(points, link_min: float, radius: float, max_frames: int, params: dict | None = None,
-                  link_handling: bool = True) -> dict:
+                  link_handling: bool = True, voxel: float | None = None, link_voxel: float | None = None) -> dict:
     """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields.
 
     link_handling: the links as calibrate leaves them (paircheck2d.settle_links: weak, ambiguous and over-long
     links fail, failed ones are repaired against submaps, the rest refined with the step prior); False: the
-    scan-to-scan links, failed below link_min only."""
+    scan-to-scan links, failed below link_min only. voxel: ingest.planar_voxel (None: derived); link_voxel:
+    the links registered at this voxel instead (an experiment: pairs at one grid, links at another)."""
     from types import SimpleNamespace
 
     import pyarrow as pa
@@ -342,10 +343,17 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     from stages.geometry.sensor_settings import derive_settings, measure_scans
     from stages.geometry.submaps import voxelise_xy
 
-    derived = derive_settings(measure_scans(points), points)
+    measured = measure_scans(points)
+    derived = derive_settings(measured, points, voxel=voxel)
     p = co.params_from_settings(derived, **(params or {}))
     scans = [voxelise_xy(np.asarray(s, dtype=np.float64)[:, :2], derived["voxel"]) for s in points]
     queries = [co.prepare_query(s, p) for s in scans]
+    pair_state = derived, p, scans, queries
+    if link_voxel is not None:
+        derived = derive_settings(measured, points, voxel=link_voxel)
+        p = co.params_from_settings(derived, **(params or {}))
+        scans = [voxelise_xy(np.asarray(s, dtype=np.float64)[:, :2], derived["voxel"]) for s in points]
+        queries = [co.prepare_query(s, p) for s in scans]
     found = [co.match(queries[k + 1], co.likelihood_field(scans[k], p), p) for k in range(len(scans) - 1)]
     # the temporal registrations calibrate computes (k+1 into k), as a link table
     rows = {name: [] for name in planar_schema().names}
@@ -363,6 +371,7 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
     link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    derived, p, scans, queries = pair_state
     return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
             "radius": radius, "max_frames": max_frames, "fields": {},
             "link_score": np.array([m["likelihood"] for m in found])}
@@ -505,7 +514,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                       symmetric: bool = False, link_handling: bool = True,
                       weak_false_accept_rate: float | None = None, graph_weak: str | None = None,
                       graph_max_gaps: int | None = None, polish_radius: float | None = None,
-                      polish_max_frames: int | None = None, both_ways: bool = False) -> dict:
+                      polish_max_frames: int | None = None, both_ways: bool = False,
+                      voxel: float | None = None, link_voxel: float | None = None) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
@@ -523,7 +533,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     max_frames = defaults.submap_max_frames if max_frames is None else max_frames
     params = {"window": defaults.search_window, **(params or {})}
     t0 = time.perf_counter()
-    state = _corr_prepare(points, link_min, radius, max_frames, params, link_handling)
+    state = _corr_prepare(points, link_min, radius, max_frames, params, link_handling, voxel, link_voxel)
     state["query"] = query
     state["symmetric"] = symmetric
     for i in np.unique(pairs).tolist():  # submaps (cached per frame, as calibrate would)
@@ -740,6 +750,10 @@ def main(argv=None) -> None:
                         "pose polish (default: the deciding submaps')")
     parser.add_argument("--polish-max-frames", type=int, default=None, help="correlative: submap frames of the "
                         "pose polish (default: the deciding submaps')")
+    parser.add_argument("--voxel", type=float, default=None, help="correlative: ingest.planar_voxel (default: "
+                        "derived from the ranges)")
+    parser.add_argument("--link-voxel", type=float, default=None, help="correlative: the temporal links "
+                        "registered at this voxel, the pairs at --voxel (an experiment)")
     parser.add_argument("--both-ways", action="store_true", help="correlative: also search a's submap into b's "
                         "for the pairs over the far half's threshold and count those whose two directions agree")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
@@ -758,7 +772,8 @@ def main(argv=None) -> None:
                        "weak_false_accept_rate": args.weak_far, "graph_weak": args.graph_weak,
                        "graph_max_gaps": args.max_gaps, "radius": args.radius, "max_frames": args.max_frames,
                        "polish_radius": args.polish_radius, "polish_max_frames": args.polish_max_frames,
-                       "both_ways": args.both_ways,
+                       "both_ways": args.both_ways, "voxel": args.voxel,
+                       "link_voxel": args.link_voxel,
                        **({"score_key": args.score} if args.score else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag
