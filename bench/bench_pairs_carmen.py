@@ -326,13 +326,15 @@ def check_icp(points, poses, pairs, workers: int, derived: bool = False) -> dict
 
 
 def _corr_prepare(points, link_min: float, radius: float, max_frames: int, params: dict | None = None,
-                  link_handling: bool = True, voxel: float | None = None, link_voxel: float | None = None) -> dict:
+                  link_handling: bool = True, voxel: float | None = None, link_voxel: float | None = None,
+                  link_predict: float | None = None) -> dict:
     """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields.
 
     link_handling: the links as calibrate leaves them (paircheck2d.settle_links: weak, ambiguous and over-long
     links fail, failed ones are repaired against submaps, the rest refined with the step prior); False: the
     scan-to-scan links, failed below link_min only. voxel: ingest.planar_voxel (None: derived); link_voxel:
-    the links registered at this voxel instead (an experiment: pairs at one grid, links at another)."""
+    the links registered at this voxel instead (an experiment: pairs at one grid, links at another);
+    link_predict: verify.link_predict_min_fit (None: the default)."""
     from types import SimpleNamespace
 
     import pyarrow as pa
@@ -367,12 +369,16 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
         store = SimpleNamespace(frames=len(scans), scan=scans.__getitem__, params=p,
                                 meta={"sensor_settings": derived})
         defaults = VerifyConfig()
-        table, _ = settle_links(store, table, defaults.link_repair, defaults.link_step_prior)
+        table, _ = settle_links(store, table, defaults.link_repair, defaults.link_step_prior,
+                                predict_min_fit=defaults.link_predict_min_fit if link_predict is None else link_predict)
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
     link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    # predicted links carry the odometry but end the submaps, as calibrate writes them (write_submaps)
+    predicted = np.array([r.startswith("predicted") for r in table.column("reason").to_pylist()], dtype=bool)
     derived, p, scans, queries = pair_state
     return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
+            "submap_ok": link_ok & ~predicted, "links_predicted": int(predicted.sum()),
             "radius": radius, "max_frames": max_frames, "fields": {},
             "link_score": np.array([m["likelihood"] for m in found])}
 
@@ -387,7 +393,7 @@ def _corr_submap(state, i: int, radius: float | None = None, max_frames: int | N
     key = ("submap", i) if (radius, max_frames) == (state["radius"], state["max_frames"]) else \
         ("submap", i, radius, max_frames)
     if key not in state["fields"]:
-        state["fields"][key], _ = build_submap(i, state["scans"], state["links"], state["link_ok"],
+        state["fields"][key], _ = build_submap(i, state["scans"], state["links"], state["submap_ok"],
                                                radius=radius, max_frames=max_frames,
                                                voxel=state["derived"]["voxel"])
     return state["fields"][key]
@@ -515,7 +521,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                       weak_false_accept_rate: float | None = None, graph_weak: str | None = None,
                       graph_max_gaps: int | None = None, polish_radius: float | None = None,
                       polish_max_frames: int | None = None, both_ways: bool = False,
-                      voxel: float | None = None, link_voxel: float | None = None) -> dict:
+                      voxel: float | None = None, link_voxel: float | None = None,
+                      link_predict: float | None = None) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
@@ -533,7 +540,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     max_frames = defaults.submap_max_frames if max_frames is None else max_frames
     params = {"window": defaults.search_window, **(params or {})}
     t0 = time.perf_counter()
-    state = _corr_prepare(points, link_min, radius, max_frames, params, link_handling, voxel, link_voxel)
+    state = _corr_prepare(points, link_min, radius, max_frames, params, link_handling, voxel, link_voxel,
+                          link_predict)
     state["query"] = query
     state["symmetric"] = symmetric
     for i in np.unique(pairs).tolist():  # submaps (cached per frame, as calibrate would)
@@ -623,7 +631,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
             "threshold": round(threshold, 4), **extra, "shared_view": view,
             "inlier_share": np.array([r["score"] if r["ok"] else 0.0 for r in res]),
             "null_quantiles": np.round(np.quantile(null_scores, [0.5, 0.9, 0.99, 1.0]), 4).tolist(),
-            "links_ok": round(float(state["link_ok"].mean()), 4),
+            "links_ok": round(float(state["link_ok"].mean()), 4), "links_predicted": state["links_predicted"],
             "settings": {**state["derived"], "radius": radius, "max_frames": max_frames, "link_min": link_min,
                          "false_accept_rate": false_accept_rate, "score": score_key, "query": query, "symmetric": symmetric,
                          "window": state["p"].window, "angle_step_deg": state["p"].angle_step_deg}}
@@ -718,7 +726,8 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
         row["polish_ms_per_pair"] = round(1000 * res["polish_s"] / max(1, res.get("polished", 0)), 1)
     if "shared_view" in res:
         row.update(view_figures(res, poses, pairs, label, kind))
-    for key in ("null", "threshold", "threshold_likelihood", "null_quantiles", "null_quantiles_likelihood", "links_ok"):
+    for key in ("null", "threshold", "threshold_likelihood", "null_quantiles", "null_quantiles_likelihood", "links_ok",
+                "links_predicted"):
         if key in res:
             row[key] = res[key]
     return row
@@ -754,6 +763,8 @@ def main(argv=None) -> None:
                         "derived from the ranges)")
     parser.add_argument("--link-voxel", type=float, default=None, help="correlative: the temporal links "
                         "registered at this voxel, the pairs at --voxel (an experiment)")
+    parser.add_argument("--link-predict", type=float, default=None, help="correlative: "
+                        "verify.link_predict_min_fit for the temporal links (default: the pipeline's)")
     parser.add_argument("--both-ways", action="store_true", help="correlative: also search a's submap into b's "
                         "for the pairs over the far half's threshold and count those whose two directions agree")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
@@ -773,7 +784,7 @@ def main(argv=None) -> None:
                        "graph_max_gaps": args.max_gaps, "radius": args.radius, "max_frames": args.max_frames,
                        "polish_radius": args.polish_radius, "polish_max_frames": args.polish_max_frames,
                        "both_ways": args.both_ways, "voxel": args.voxel,
-                       "link_voxel": args.link_voxel,
+                       "link_voxel": args.link_voxel, "link_predict": args.link_predict,
                        **({"score_key": args.score} if args.score else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag

@@ -17,7 +17,8 @@ import pytest
 from stages.geometry import correlative as co
 from stages.geometry.paircheck2d import (LINK_MAX_STEP_RATIO, LINK_REPAIR_MIN_MARGIN, NULL_NEAR_WINDOW, NULL_SEED,
                                          apply_step_prior, failure_warning, far_apart, mark_weak_links, null_pairs,
-                                         null_threshold, planar_schema, repair_links, settle_links)
+                                         null_threshold, planar_schema, predict_links, repair_links,
+                                         settle_links)
 from stages.geometry.sensor_settings import derive_settings, measure_scans
 from stages.geometry.submaps import build_submap, se2, se2_inv, submap_members, transform_xy, voxelise_xy
 
@@ -276,6 +277,39 @@ def test_the_step_prior_decides_along_a_corridor_and_nowhere_else(world):
     kept, _ = apply_step_prior(building_store, _links_table(truth, np.ones(24, bool), np.full(24, 0.3)), weight=1.0)
     kept_poses = np.array(kept.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
     assert np.hypot(kept_poses[:, 0, 3] - truth[:, 0, 2], kept_poses[:, 1, 3] - truth[:, 1, 2]).max() < 0.05
+
+
+def test_a_link_that_slid_along_a_corridor_is_predicted_from_its_neighbours():
+    corridor = np.array([(-60.0, -1.5, 60.0, -1.5), (-60.0, 1.5, 60.0, 1.5)])  # no end within range
+    ranges = [ray_cast(float(x), 0.0, 0.0, corridor, max_range=8.0) for x in range(26)]
+    store = _planar_store(ranges)
+    rel = np.stack([se2(1.0, 0.0, 0.0)] * 25)
+    ok = np.ones(25, bool)
+    rel[12], ok[12] = se2(2.6, 0.0, 0.0), False  # the search slid 1.6 m too far and the step limit failed it
+    rel[18], ok[18] = se2(0.0, 0.0, 0.0), False  # scored too little: its rotation is not trusted either
+    table = _links_table(rel, ok)
+    reasons = table.column("reason").to_pylist()
+    reasons[12], reasons[18] = "implausible step (2.600 m > 2.000 m)", "weak registration (score 0.30 < 0.45)"
+    table = table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
+    predicted, count = predict_links(store, table, min_fit=0.85, max_step=2.0)
+    assert count == 1 and predicted.column("ok").to_pylist() == [True] * 18 + [False] + [True] * 6
+    row = predicted.slice(12, 1).to_pylist()[0]
+    assert row["reason"].startswith("predicted from the neighbouring links")
+    assert np.hypot(*(np.asarray(row["relative_pose"]).reshape(4, 4)[:2, 3] - [1.0, 0.0])) < 0.1
+    for name in ("ok", "reason", "relative_pose"):  # the other links are untouched
+        assert predicted.column(name).to_pylist()[:12] == table.column(name).to_pylist()[:12]
+    unchanged, count = predict_links(store, table, min_fit=0.0, max_step=2.0)  # off
+    assert count == 0 and unchanged.column("ok").to_pylist() == ok.tolist()
+    # a scan that lies far worse on the previous one's lines at the predicted step stays failed: a doorway
+    doorway = np.array([(-60.0, -1.5, 60.0, -1.5), (-60.0, 1.5, 0.6, 1.5), (0.6, 1.5, 0.6, 6.0), (1.4, 1.5, 1.4, 6.0),
+                        (1.4, 1.5, 60.0, 1.5)])
+    near_store = _planar_store([ray_cast(0.0, 0.0, 0.0, doorway, max_range=8.0)] * 4)  # the robot stood there
+    stood = np.stack([se2(1.2, 0.0, 0.0), np.eye(3), se2(1.2, 0.0, 0.0)])  # its neighbours: a metre per link
+    doubtful = _links_table(stood, np.array([True, False, True]))
+    doubtful = doubtful.set_column(doubtful.schema.get_field_index("reason"), "reason",
+                                   pa.array(["", "weak registration (score 0.55, margin 0.01 < 0.1: ambiguous)", ""]))
+    kept, count = predict_links(near_store, doubtful, min_fit=0.85)
+    assert count == 0 and kept.column("ok").to_pylist() == [True, False, True]
 
 
 def test_the_step_prior_does_not_move_a_robot_that_stood_still():

@@ -59,6 +59,9 @@ LINK_STEP_MAX_FIT_DROP = 0.02
 # 1.7 typical steps from the previous one, but held links of freiburg-campus jumped 2.25-2.62 m and a repair
 # 4.1 m (its typical step is 1.06 m).
 LINK_MAX_STEP_RATIO = 2.0
+# A link still failed after the repair is predicted from its neighbours (predict_links): the mean step of up to
+# LINK_PREDICT_NEIGHBOURS links that hold within two links of it, each side first.
+LINK_PREDICT_NEIGHBOURS = 2
 REASON_SETTINGS = {  # what a user can change when many frames fail for this reason
     "too few points": "ingest.planar_voxel (smaller) or verify.min_points",
     "weak registration": "verify.search_window (consecutive scans farther apart than the window?)",
@@ -397,6 +400,58 @@ def repair_links(store: PlanarStore, links: pa.Table, max_step: float = float("i
     return pa.table(rows, schema=links.schema), repaired
 
 
+def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step: float = float("inf")
+                  ) -> tuple[pa.Table, int]:
+    """Failed consecutive-scan links predicted by a constant-velocity model, as an odometry-free front end
+    predicts its next scan: the mean translation of the neighbouring links that hold (LINK_PREDICT_NEIGHBOURS,
+    within two links) with the matcher's own rotation, refined by point-to-line ICP with a prior toward that
+    step. Only links that failed as ambiguous or too long: there the search fit the scans but slid along a
+    corridor whose ends lie out of range, its rotation right and the translation left open by the walls
+    (links that scored too little had the rotation wrong too, outdoors by 10-70 degrees). The prediction
+    replaces the failure when the scan lies on the previous scan's lines at least min_fit times as well as at
+    the matched pose (correlative.line_fit) and within max_step metres (CARMEN, README: predicted links).
+    Returns (links, how many were predicted)."""
+    if min_fit <= 0:
+        return links, 0
+    src = links.column("src").to_numpy()
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    held = ok.copy()  # neighbours among the links that held before, not among the predictions
+    rows = {name: links.column(name).to_pylist() for name in links.schema.names}
+    p = store.params
+    predicted = 0
+    reasons = links.column("reason").to_pylist()
+    for row in np.flatnonzero(~ok).tolist():
+        if not (reasons[row].startswith("implausible step") or reasons[row].endswith("ambiguous)")):
+            continue  # only where the search fit the scans but slid: below LINK_MIN_SCORE the rotation is open too
+        near = [j for j in (row - 1, row + 1, row - 2, row + 2)
+                if 0 <= j < len(src) and held[j] and abs(int(src[j]) - int(src[row])) <= 2]
+        near = near[:LINK_PREDICT_NEIGHBOURS]
+        if not near:
+            continue
+        step = np.mean(poses[near][:, :2, 3], axis=0)
+        matched = co.to_3x3(poses[row])
+        start = matched.copy()
+        start[:2, 2] = step
+        k = int(src[row])
+        scan, query = store.scan(k), store.scan(k + 1)
+        if len(scan) == 0 or len(query) == 0:
+            continue
+        fld = co.likelihood_field(scan, p)
+        refined = co.icp_point_to_line(co._subsample(query, 256), fld, start, p.inlier_distance,
+                                       LINK_STEP_ICP_ITERATIONS, step, 1.0)
+        reach = float(np.linalg.norm(scan, axis=1).max())
+        fit_matched, fit = co.line_fit(query, fld, np.stack([matched, refined]), p.inlier_distance, reach)
+        if fit < min_fit * fit_matched or fit <= 0 or float(np.hypot(*refined[:2, 2])) > max_step:
+            continue
+        rows["ok"][row] = True
+        rows["reason"][row] = f"predicted from the neighbouring links (line fit {fit:.2f}, matched {fit_matched:.2f})"
+        rows["yaw"][row] = float(np.arctan2(refined[1, 0], refined[0, 0]))
+        rows["relative_pose"][row] = co.to_4x4(refined).reshape(16).tolist()
+        predicted += 1
+    return pa.table(rows, schema=links.schema), predicted
+
+
 def typical_step(links: pa.Table) -> np.ndarray | None:
     """(2,) the median translation of the links that beat every other pose by LINK_REPAIR_MIN_MARGIN, in the
     earlier scan's frame (about 1 m straight ahead on the CARMEN logs), or None with fewer than
@@ -435,7 +490,8 @@ def refine_links_chunk(task: dict) -> list[tuple[list[float], bool]]:
 
 def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executor=None,
                      max_step: float = float("inf")) -> tuple[pa.Table, dict]:
-    """Every link that holds, refined again by ICP with a prior toward the sequence's typical step.
+    """Every link that holds (the predicted ones aside), refined again by ICP with a prior toward the
+    sequence's typical step.
 
     In a corridor whose ends lie out of range two consecutive scans fit at every shift along it, and the
     search ended near no motion at all: on aces 40 of the 313 links were more than 0.3 m or 3 degrees off the
@@ -445,7 +501,9 @@ def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executo
     step = typical_step(links) if weight > 0 else None
     if step is None:
         return links, {"link_step_prior": None}
-    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    # predicted links were refined toward their neighbours' step already, which follows the robot's speed
+    predicted = np.array([r.startswith("predicted") for r in links.column("reason").to_pylist()], dtype=bool)
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~predicted
     src = links.column("src").to_numpy()
     poses = links.column("relative_pose").to_pylist()
     rows = np.flatnonzero(ok)
@@ -481,29 +539,34 @@ def mark_long_links(links: pa.Table, max_step: float) -> pa.Table:
     return _fail_links(links, long, reasons)
 
 
-def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: float, executor=None
-                 ) -> tuple[pa.Table, dict]:
+def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: float, executor=None,
+                 predict_min_fit: float = 0.0) -> tuple[pa.Table, dict]:
     """The consecutive-scan links as the submaps and the odometry use them: weak and ambiguous ones fail
     (mark_weak_links), so do those longer than LINK_MAX_STEP_RATIO typical steps (mark_long_links), the
-    failures are tried again against submaps (repair_links, when repair), and every link that holds is
-    refined with the step prior (apply_step_prior, weight step_prior, within the same step limit). Returns (links,
-    summary)."""
+    failures are tried again against submaps (repair_links, when repair), those still failed predicted from
+    their neighbours (predict_links, when predict_min_fit > 0), and every link that holds is refined with the
+    step prior (apply_step_prior, weight step_prior, within the same step limit). Returns (links, summary)."""
     links = mark_weak_links(links)
     step = typical_step(links)
     max_step = float("inf") if step is None else LINK_MAX_STEP_RATIO * float(np.hypot(*step))
     if np.isfinite(max_step):
         links = mark_long_links(links, max_step)
     links, repaired = repair_links(store, links, max_step) if repair else (links, 0)
+    links, predicted = predict_links(store, links, predict_min_fit, max_step)
     links, summary = apply_step_prior(store, links, step_prior, executor, max_step)
-    return links, {"links_repaired": repaired, "link_max_step": round(max_step, 3) if np.isfinite(max_step) else None,
+    return links, {"links_repaired": repaired, "links_predicted": predicted,
+                   "link_max_step": round(max_step, 3) if np.isfinite(max_step) else None,
                    **summary}
 
 
 def write_submaps(store: PlanarStore, links: pa.Table, radius: float, max_frames: int, out: Path) -> dict:
-    """Every frame's submap from the chained links, voxelised, into out/submap_xy.f32 + submap_offsets.npy."""
+    """Every frame's submap from the chained links, voxelised, into out/submap_xy.f32 + submap_offsets.npy.
+    Predicted links (predict_links) end a submap like failed ones: the odometry can carry a guess, a submap
+    that the closures are matched against should not."""
     n = store.frames
     poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    predicted = np.array([r.startswith("predicted") for r in links.column("reason").to_pylist()], dtype=bool)
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~predicted
     chain, chain_ok = chain_links(n, links.column("src").to_numpy(), poses, ok, planar=True)
     scans = [store.scan(i) for i in range(n)]
     offsets, sizes = [0], []
@@ -557,7 +620,8 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     links = run_sharded(store.using("scan"), pairs_array(k, k + 1), verify_cfg, out / "shards_links", executor,
                         progress, "consecutive scans")
     links, link_summary = settle_links(store, links, bool(verify_cfg["link_repair"]),
-                                       float(verify_cfg["link_step_prior"]), executor)
+                                       float(verify_cfg["link_step_prior"]), executor,
+                                       float(verify_cfg.get("link_predict_min_fit", 0.0)))
     pq.write_table(links, out / "temporal_checks.parquet")
     summary = write_submaps(store, links, float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]),
                             out)
