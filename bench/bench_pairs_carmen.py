@@ -341,7 +341,7 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
 
     from schemas.config import VerifyConfig
     from stages.geometry import correlative as co
-    from stages.geometry.paircheck2d import append_check_row, planar_schema, settle_links
+    from stages.geometry.paircheck2d import append_check_row, planar_schema, is_predicted, settle_links
     from stages.geometry.sensor_settings import derive_settings, measure_scans
     from stages.geometry.submaps import voxelise_xy
 
@@ -374,11 +374,10 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
     link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
-    # predicted links carry the odometry but end the submaps, as calibrate writes them (write_submaps)
-    predicted = np.array([r.startswith("predicted") for r in table.column("reason").to_pylist()], dtype=bool)
+    guessed = is_predicted(table)  # these carry the odometry but end the submaps, as in calibrate (write_submaps)
     derived, p, scans, queries = pair_state
     return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
-            "submap_ok": link_ok & ~predicted, "links_predicted": int(predicted.sum()),
+            "submap_ok": link_ok & ~guessed, "links_predicted": int(guessed.sum()),
             "radius": radius, "max_frames": max_frames, "fields": {},
             "link_score": np.array([m["likelihood"] for m in found])}
 

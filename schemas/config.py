@@ -353,8 +353,8 @@ class VerifyConfig(Section):
                                         "predicted from its neighbours (their mean step with the matcher's rotation, "
                                         "refined by ICP with a prior toward that step) and kept for the odometry, not "
                                         "the submaps, when its scan lies on the previous scan's lines at least this "
-                                        "share as well as at the matched pose (0.85 measured); 0 = off, the default: it won indoors and lost "
-                                        "outdoors (README: predicted links)")
+                                        "share as well as at the matched pose (0.85 measured); 0 = off, the "
+                                        "default: it won indoors and lost outdoors (README: predicted links)")
 
 
 class BaselineConfig(Section):

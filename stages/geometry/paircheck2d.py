@@ -62,6 +62,7 @@ LINK_MAX_STEP_RATIO = 2.0
 # A link still failed after the repair is predicted from its neighbours (predict_links): the mean step of up to
 # LINK_PREDICT_NEIGHBOURS links that hold within two links of it, each side first.
 LINK_PREDICT_NEIGHBOURS = 2
+PREDICTED_REASON = "predicted from the neighbouring links"
 REASON_SETTINGS = {  # what a user can change when many frames fail for this reason
     "too few points": "ingest.planar_voxel (smaller) or verify.min_points",
     "weak registration": "verify.search_window (consecutive scans farther apart than the window?)",
@@ -400,6 +401,11 @@ def repair_links(store: PlanarStore, links: pa.Table, max_step: float = float("i
     return pa.table(rows, schema=links.schema), repaired
 
 
+def is_predicted(links: pa.Table) -> np.ndarray:
+    """(L,) bool: the links predict_links predicted (ok, with a reason that says so)."""
+    return np.array([r.startswith(PREDICTED_REASON) for r in links.column("reason").to_pylist()], dtype=bool)
+
+
 def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step: float = float("inf")
                   ) -> tuple[pa.Table, int]:
     """Failed consecutive-scan links predicted by a constant-velocity model, as an odometry-free front end
@@ -419,7 +425,7 @@ def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step:
     held = ok.copy()  # neighbours among the links that held before, not among the predictions
     rows = {name: links.column(name).to_pylist() for name in links.schema.names}
     p = store.params
-    predicted = 0
+    count = 0
     reasons = links.column("reason").to_pylist()
     for row in np.flatnonzero(~ok).tolist():
         if not (reasons[row].startswith("implausible step") or reasons[row].endswith("ambiguous)")):
@@ -445,11 +451,11 @@ def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step:
         if fit < min_fit * fit_matched or fit <= 0 or float(np.hypot(*refined[:2, 2])) > max_step:
             continue
         rows["ok"][row] = True
-        rows["reason"][row] = f"predicted from the neighbouring links (line fit {fit:.2f}, matched {fit_matched:.2f})"
+        rows["reason"][row] = f"{PREDICTED_REASON} (line fit {fit:.2f}, matched {fit_matched:.2f})"
         rows["yaw"][row] = float(np.arctan2(refined[1, 0], refined[0, 0]))
         rows["relative_pose"][row] = co.to_4x4(refined).reshape(16).tolist()
-        predicted += 1
-    return pa.table(rows, schema=links.schema), predicted
+        count += 1
+    return pa.table(rows, schema=links.schema), count
 
 
 def typical_step(links: pa.Table) -> np.ndarray | None:
@@ -502,8 +508,7 @@ def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executo
     if step is None:
         return links, {"link_step_prior": None}
     # predicted links were refined toward their neighbours' step already, which follows the robot's speed
-    predicted = np.array([r.startswith("predicted") for r in links.column("reason").to_pylist()], dtype=bool)
-    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~predicted
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~is_predicted(links)
     src = links.column("src").to_numpy()
     poses = links.column("relative_pose").to_pylist()
     rows = np.flatnonzero(ok)
@@ -552,9 +557,9 @@ def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: 
     if np.isfinite(max_step):
         links = mark_long_links(links, max_step)
     links, repaired = repair_links(store, links, max_step) if repair else (links, 0)
-    links, predicted = predict_links(store, links, predict_min_fit, max_step)
+    links, predicted_count = predict_links(store, links, predict_min_fit, max_step)
     links, summary = apply_step_prior(store, links, step_prior, executor, max_step)
-    return links, {"links_repaired": repaired, "links_predicted": predicted,
+    return links, {"links_repaired": repaired, "links_predicted": predicted_count,
                    "link_max_step": round(max_step, 3) if np.isfinite(max_step) else None,
                    **summary}
 
@@ -565,8 +570,7 @@ def write_submaps(store: PlanarStore, links: pa.Table, radius: float, max_frames
     that the closures are matched against should not."""
     n = store.frames
     poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    predicted = np.array([r.startswith("predicted") for r in links.column("reason").to_pylist()], dtype=bool)
-    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~predicted
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~is_predicted(links)
     chain, chain_ok = chain_links(n, links.column("src").to_numpy(), poses, ok, planar=True)
     scans = [store.scan(i) for i in range(n)]
     offsets, sizes = [0], []
