@@ -401,6 +401,19 @@ def repair_links(store: PlanarStore, links: pa.Table, max_step: float = float("i
     return pa.table(rows, schema=links.schema), repaired
 
 
+def refine_link_with_prior(scan: np.ndarray, query: np.ndarray, start: np.ndarray, reference: np.ndarray,
+                           step: np.ndarray, weight: float, p: co.MatchParams) -> tuple[np.ndarray, float, float]:
+    """Scan k+1 (query) refined into scan k from start (3x3) by point-to-line ICP with a prior of this weight
+    toward step. Returns (refined 3x3, line fit at reference, line fit at refined): the fits say whether the
+    refined pose lies on scan k's lines as well as the reference does (correlative.line_fit)."""
+    fld = co.likelihood_field(scan, p)
+    refined = co.icp_point_to_line(co._subsample(query, 256), fld, start, p.inlier_distance,
+                                   LINK_STEP_ICP_ITERATIONS, np.asarray(step), weight)
+    reach = float(np.linalg.norm(scan, axis=1).max()) if len(scan) else 0.0
+    fit_reference, fit_refined = co.line_fit(query, fld, np.stack([reference, refined]), p.inlier_distance, reach)
+    return refined, float(fit_reference), float(fit_refined)
+
+
 def is_predicted(links: pa.Table) -> np.ndarray:
     """(L,) bool: the links predict_links predicted (ok, with a reason that says so)."""
     return np.array([r.startswith(PREDICTED_REASON) for r in links.column("reason").to_pylist()], dtype=bool)
@@ -422,7 +435,6 @@ def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step:
     src = links.column("src").to_numpy()
     ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
-    held = ok.copy()  # neighbours among the links that held before, not among the predictions
     rows = {name: links.column(name).to_pylist() for name in links.schema.names}
     p = store.params
     count = 0
@@ -431,7 +443,7 @@ def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step:
         if not (reasons[row].startswith("implausible step") or reasons[row].endswith("ambiguous)")):
             continue  # only where the search fit the scans but slid: below LINK_MIN_SCORE the rotation is open too
         near = [j for j in (row - 1, row + 1, row - 2, row + 2)
-                if 0 <= j < len(src) and held[j] and abs(int(src[j]) - int(src[row])) <= 2]
+                if 0 <= j < len(src) and ok[j] and abs(int(src[j]) - int(src[row])) <= 2]  # not predictions
         near = near[:LINK_PREDICT_NEIGHBOURS]
         if not near:
             continue
@@ -443,11 +455,7 @@ def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step:
         scan, query = store.scan(k), store.scan(k + 1)
         if len(scan) == 0 or len(query) == 0:
             continue
-        fld = co.likelihood_field(scan, p)
-        refined = co.icp_point_to_line(co._subsample(query, 256), fld, start, p.inlier_distance,
-                                       LINK_STEP_ICP_ITERATIONS, step, 1.0)
-        reach = float(np.linalg.norm(scan, axis=1).max())
-        fit_matched, fit = co.line_fit(query, fld, np.stack([matched, refined]), p.inlier_distance, reach)
+        refined, fit_matched, fit = refine_link_with_prior(scan, query, start, matched, step, 1.0, p)
         if fit < min_fit * fit_matched or fit <= 0 or float(np.hypot(*refined[:2, 2])) > max_step:
             continue
         rows["ok"][row] = True
@@ -479,13 +487,9 @@ def refine_links_chunk(task: dict) -> list[tuple[list[float], bool]]:
     p = co.MatchParams(**task["match"])
     out = []
     for k, pose in zip(task["src"], task["poses"]):
-        fld = co.likelihood_field(task["scans"][k], p)
         planar = co.to_3x3(pose)
-        query = task["scans"][k + 1]
-        refined = co.icp_point_to_line(co._subsample(query, 256), fld, planar, p.inlier_distance,
-                                       LINK_STEP_ICP_ITERATIONS, np.asarray(task["step"]), task["weight"])
-        reach = float(np.linalg.norm(task["scans"][k], axis=1).max()) if len(task["scans"][k]) else 0.0
-        before, after = co.line_fit(query, fld, np.stack([planar, refined]), p.inlier_distance, reach)
+        refined, before, after = refine_link_with_prior(task["scans"][k], task["scans"][k + 1], planar, planar,
+                                                        task["step"], task["weight"], p)
         # ICP can slide a link along a path past any plausible step, the prior notwithstanding (freiburg-campus:
         # a 1.07 m link, 0.12 m off the corrected poses, refined to 2.31 m): the step limit holds for it too
         too_long = float(np.hypot(*refined[:2, 2])) > task["max_step"]
@@ -625,7 +629,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
                         progress, "consecutive scans")
     links, link_summary = settle_links(store, links, bool(verify_cfg["link_repair"]),
                                        float(verify_cfg["link_step_prior"]), executor,
-                                       float(verify_cfg.get("link_predict_min_fit", 0.0)))
+                                       float(verify_cfg["link_predict_min_fit"]))
     pq.write_table(links, out / "temporal_checks.parquet")
     summary = write_submaps(store, links, float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]),
                             out)
