@@ -350,8 +350,9 @@ class VerifyConfig(Section):
                                    "say nothing; 0 = off (README: links that hold where the scans do not)")
     link_predict_min_fit: float = Field(0.0, ge=0, le=1, description="2D laser: a consecutive-scan link still "
                                         "failed after the repair as ambiguous or too long (a corridor slid along) is "
-                                        "predicted from its neighbours (their mean step with the matcher's rotation, "
-                                        "refined by ICP with a prior toward that step) and kept for the odometry, not "
+                                        "predicted from its neighbours after the step prior (their mean step with the "
+                                        "matcher's rotation, refined by ICP with a prior toward that step) and kept "
+                                        "for the odometry, not "
                                         "the submaps, when its scan lies on the previous scan's lines at least this "
                                         "share as well as at the matched pose (0.85 measured); 0 = off, the "
                                         "default: it won indoors and lost outdoors (README: predicted links)")

@@ -312,6 +312,23 @@ def test_a_link_that_slid_along_a_corridor_is_predicted_from_its_neighbours():
     assert count == 0 and kept.column("ok").to_pylist() == [True, False, True]
 
 
+def test_a_failed_link_is_predicted_from_neighbours_the_step_prior_has_refined():
+    # a corridor whose last links held at no motion (what the search finds there) with one slid link among them:
+    # the prediction must read the neighbours after the step prior moved them to the robot's 1 m, not before
+    corridor = np.array([(-60.0, -1.5, 80.0, -1.5), (-60.0, 1.5, 80.0, 1.5)])
+    store = _planar_store([ray_cast(float(x), 0.0, 0.0, corridor, max_range=8.0) for x in range(37)])
+    rel = np.stack([se2(1.0, 0.0, 0.0)] * 36)
+    rel[30:] = np.eye(3)
+    rel[33] = se2(2.6, 0.0, 0.0)  # slid 1.6 m too far: the step limit (2 typical steps) fails it
+    margin = np.where(np.arange(36) < 30, 0.3, 0.01)  # 30 confident links: the typical step is 1 m
+    settled, summary = settle_links(store, _links_table(rel, np.ones(36, bool), margin), repair=False,
+                                    step_prior=1.0, predict_min_fit=0.85)
+    assert summary["links_predicted"] == 1 and all(settled.column("ok").to_pylist())
+    assert settled.column("reason").to_pylist()[33].startswith("predicted from the neighbouring links")
+    poses = np.array(settled.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
+    np.testing.assert_allclose(poses[30:, 0, 3], 1.0, atol=0.1)
+
+
 def test_the_step_prior_does_not_move_a_robot_that_stood_still():
     # a corridor with door frames every 4 m: the robot drives 1 m steps, then stands at x = 20 for 5 scans;
     # the frames the robot sees pin the standing links at zero, so the prior toward 1 m must leave them

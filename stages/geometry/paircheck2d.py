@@ -552,17 +552,19 @@ def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: 
                  predict_min_fit: float = 0.0) -> tuple[pa.Table, dict]:
     """The consecutive-scan links as the submaps and the odometry use them: weak and ambiguous ones fail
     (mark_weak_links), so do those longer than LINK_MAX_STEP_RATIO typical steps (mark_long_links), the
-    failures are tried again against submaps (repair_links, when repair), those still failed predicted from
-    their neighbours (predict_links, when predict_min_fit > 0), and every link that holds is refined with the
-    step prior (apply_step_prior, weight step_prior, within the same step limit). Returns (links, summary)."""
+    failures are tried again against submaps (repair_links, when repair), every link that holds is refined with
+    the step prior (apply_step_prior, weight step_prior, within the same step limit), and those still failed
+    are predicted from their refined neighbours (predict_links, when predict_min_fit > 0). Returns (links,
+    summary)."""
     links = mark_weak_links(links)
     step = typical_step(links)
     max_step = float("inf") if step is None else LINK_MAX_STEP_RATIO * float(np.hypot(*step))
     if np.isfinite(max_step):
         links = mark_long_links(links, max_step)
     links, repaired = repair_links(store, links, max_step) if repair else (links, 0)
-    links, predicted_count = predict_links(store, links, predict_min_fit, max_step)
     links, summary = apply_step_prior(store, links, step_prior, executor, max_step)
+    # after the prior: a corridor's neighbours otherwise hold their no-motion steps (aces, ingest.min_turn 30)
+    links, predicted_count = predict_links(store, links, predict_min_fit, max_step)
     return links, {"links_repaired": repaired, "links_predicted": predicted_count,
                    "link_max_step": round(max_step, 3) if np.isfinite(max_step) else None,
                    **summary}
