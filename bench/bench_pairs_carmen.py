@@ -434,8 +434,9 @@ def graph_keeps(state, pairs: np.ndarray, transform: np.ndarray, strong: np.ndar
                                     max_gap=n)
     settings = ConsistencyConfig().model_dump(include=SEED_CHECK_KEYS)
     earlier = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4)))
+    guessed = np.r_[False, state["link_ok"] & ~state["submap_ok"]]  # frames reached by a predicted link
     return keep_pairs(settings, odometry, gaps, runs, earlier, pairs, transform, strong, weak, check, order,
-                      max_gaps)[0]
+                      max_gaps, guessed)[0]
 
 
 def _value(res: dict, key: str) -> float:

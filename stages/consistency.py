@@ -16,12 +16,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from stages.geometry.posegraph import ate_rigid, check_closures, noise_from, relative_to_first
-from stages.io.odometry import equals_ground_truth, odometry_of, planar_scans
+from stages.io.odometry import equals_ground_truth, odometry_of, planar_scans, predicted_steps
 from stages.learning.labels import accepted_closures, load_labels
 
-VERSION = 5  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
+VERSION = 6  # 2: 3D LiDAR registrations below consistency.odometry_min_fitness are no odometry;
 # 3: auto skips a dataset odometry that equals the ground truth; 4: closures to a frame alone in its odometry
-# segment are not consistent (unchecked); 5: planar gaps get a loose step prior (posegraph.PLANAR_GAP_SIGMA_T)
+# segment are not consistent (unchecked); 5: planar gaps get a loose step prior (posegraph.PLANAR_GAP_SIGMA_T);
+# 6: predicted planar steps a guess's noise (posegraph.PREDICTED_STEP_SIGMA_T)
 SECTIONS = ("consistency",)
 CLOSURES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("consistent", pa.bool_()),
                              ("pcm_kept", pa.bool_()), ("gnc_weight", pa.float64())])
@@ -39,6 +40,7 @@ def graph_inputs(cfg: dict, inputs: dict[str, Path]) -> dict:
     src, dst, relative = accepted_closures(load_labels(inputs["labels"])[1])
     panorama = meta["modality"] == "panorama"
     return {"odometry": odometry, "source": source, "gaps": gaps, "runs": runs, "src": src, "dst": dst,
+            "guessed": predicted_steps(source, inputs.get("calibration"), len(runs)),
             "relative": relative, "dof": 3 if panorama or planar_scans(frames_dir) else 6, "panorama": panorama}
 
 
@@ -47,7 +49,8 @@ def check(cfg: dict, graph: dict, **options):
     return check_closures(graph["odometry"], graph["src"], graph["dst"], graph["relative"], noise=noise_from(cfg),
                           dof=graph["dof"], method=cfg["method"],
                           rotation_only=np.full(len(graph["src"]), graph["panorama"]),
-                          probability=cfg["probability"], runs=graph["runs"], weak_steps=graph["gaps"][1:], **options)
+                          probability=cfg["probability"], runs=graph["runs"], weak_steps=graph["gaps"][1:],
+                          guessed_steps=None if graph["guessed"] is None else graph["guessed"][1:], **options)
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:

@@ -21,10 +21,11 @@ from stages.retrieval.neighbours import (DescriptorSpace, feature_candidates, pa
                                         union_pairs)
 from stages.retrieval.propagate import joined, propagated_pairs
 
-VERSION = 7  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
+VERSION = 8  # 2: a second, training-free source of candidates; proposed_by; 3: expand.learned_distance;
 # 4: the propagated source; 5: predicted_pose, no prediction across an odometry gap, no ground truth as odometry,
 # seeds checked by the robust pose graph (expand.propagation_seeds); 6: no seed touches a frame the odometry
-# does not tie to a neighbour; 7: the seed check's planar gaps get a loose step prior
+# does not tie to a neighbour; 7: the seed check's planar gaps get a loose step prior; 8: and predicted steps
+# a guess's (posegraph.PREDICTED_STEP_SIGMA_T)
 SECTIONS = ("expand",)
 
 CANDIDATES_SCHEMA = pa.schema([("src", pa.int64()), ("dst", pa.int64()), ("feature_distance", pa.float32()),
@@ -83,7 +84,7 @@ def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, input
     labelled "propagated". seed_check (consistency settings): only the closures the robust pose graph keeps
     seed it. Returns the merged (src, dst, proposed_by, predicted pose: 16 numbers or None) and seed counts."""
     from stages.geometry.posegraph import check_with, odometry_segments
-    from stages.io.odometry import odometry_of, planar_scans
+    from stages.io.odometry import odometry_of, planar_scans, predicted_steps
 
     src, dst, proposed = pairs
     n = len(sets["pos"][0]) - 1
@@ -92,13 +93,14 @@ def add_propagated(cfg: dict, odometry_cfg: dict, seed_check: dict | None, input
     if closures == 0:
         return src, dst, proposed, [None] * len(src), {}
     runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
-    odometry, _, gaps = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"], runs,
-                                    odometry_cfg["min_fitness"])
+    odometry, source, gaps = odometry_of(odometry_cfg["choice"], inputs["frames"], inputs["calibration"], runs,
+                                         odometry_cfg["min_fitness"])
     # a frame without a registration breaks the chain: nothing is predicted across it
     segments = odometry_segments(runs, gaps)
     if seed_check is not None:  # a wrong closure would propose its look-alike neighbours as a consistent streak
         kept = check_with(seed_check, odometry, gaps, runs, seed_src, seed_dst, relative,
-                          dof=3 if planar_scans(inputs["frames"]) else 6)
+                          dof=3 if planar_scans(inputs["frames"]) else 6,
+                          guessed=predicted_steps(source, inputs["calibration"], len(runs)))
         seed_src, seed_dst, relative = seed_src[kept], seed_dst[kept], relative[kept]
     seeds = {"propagation_seeds": int(len(seed_src)), "closures_not_seeding": int(closures - len(seed_src))}
     a, b, _, pose = propagated_pairs(odometry, segments, seed_src, seed_dst, relative, cfg["propagation_window"],

@@ -13,7 +13,7 @@ from stages.geometry.paircheck2d import (PlanarStore, failure_warning, null_rule
                                          slide_check, uses_correlative, with_relative_poses)
 from stages.geometry.se3 import planar_pose_error
 
-VERSION = 12  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
+VERSION = 13  # 2: 2D laser scans checked by the correlative matcher against submaps; 3: scored by the margin over the best other pose;
 # 4: 2D laser pairs record likelihood and margin; null_score = both tests each against its null threshold;
 # 5: panoramas accepted by parallax against their temporal neighbours' (verify.panorama_threshold = parallax),
 # earlier epochs' accepted pairs compete for the closest pair of a frame; 6: 3D LiDAR pairs registered against the
@@ -23,7 +23,7 @@ VERSION = 12  # 2: 2D laser scans checked by the correlative matcher against sub
 # voxel's precision (verify.polish_poses); 10: accepted 2D laser pairs that fit better beyond the search window
 # rejected (verify.slide_window); 11: 2D laser pairs between the null's threshold and its far half's accepted when the
 # robust pose graph keeps them (verify.graph_check); 12: weak pairs refused because nothing ties their frames say
-# so (WEAK_UNTIED, manifest weak_untied)
+# so (WEAK_UNTIED, manifest weak_untied); 13: predicted planar steps get a guess's noise in the graph check
 SECTIONS = ("verify",)
 PAIR_RULES = {"min": np.minimum, "max": np.maximum, "mean": lambda a, b: (a + b) / 2}
 
@@ -171,16 +171,17 @@ def graph_keeps(check: dict, inputs: dict[str, Path], pairs: np.ndarray, poses: 
     margin that a mirrored corridor reaches cannot tell one corridor from a look-alike; the motion between the
     closures can."""
     from stages.geometry.posegraph import keep_pairs
-    from stages.io.odometry import odometry_of
+    from stages.io.odometry import odometry_of, predicted_steps
     from stages.learning.labels import accepted_closures, load_labels
 
     runs = pq.read_table(inputs["frames"] / "frames.parquet", columns=["run"]).column("run").to_numpy().astype(np.int64)
-    odometry, _, gaps = odometry_of(check["odometry"], inputs["frames"], inputs["calibration"], runs,
-                                    check["min_fitness"])
+    odometry, source, gaps = odometry_of(check["odometry"], inputs["frames"], inputs["calibration"], runs,
+                                         check["min_fitness"])
+    guessed = predicted_steps(source, inputs["calibration"], len(runs))
     earlier = accepted_closures(load_labels(inputs["labels"])[1])
     weak = np.zeros(len(strong), dtype=bool) if weak is None else weak
     return keep_pairs(check, odometry, gaps, runs, earlier, pairs, poses, strong, weak, graph_check, graph_weak,
-                      max_gaps)
+                      max_gaps, guessed)
 
 
 def main(conf: dict, inputs: dict[str, Path], out: Path, env) -> dict:

@@ -171,6 +171,28 @@ def test_unknown_odometry_steps_let_closures_place_the_frames_after_them():
     assert ate_rigid(trusted.poses, gt) > 2 * ate_rigid(res.poses, gt)
 
 
+def test_a_predicted_step_is_a_guess_whose_rotation_closures_may_correct_but_not_flip():
+    gt = relative_to_first(loop(200, laps=2, radius=40.0))
+    src = np.arange(0, 100, 5)
+    dst = src + 100
+    rel = _inv(gt[src]) @ gt[dst]
+    guessed = np.zeros(199, bool)
+    guessed[119] = True  # the link 119 -> 120 was predicted from its neighbours, its rotation 15 degrees off
+
+    def turned_at_the_guess(angle: float) -> np.ndarray:  # the odometry, exact but for that step's rotation
+        odo = gt.copy()
+        odo[120:] = (gt[120] @ se2(0.0, 0.0, angle) @ _inv(gt[120]))[None] @ gt[120:]
+        return odo
+
+    odo = turned_at_the_guess(math.radians(15))
+    measured = check_closures(odo, src, dst, rel)  # the step taken as measured: the closures across it disagree
+    assert not measured.consistent.all()
+    res = check_closures(odo, src, dst, rel, guessed_steps=guessed)
+    assert res.consistent.all() and ate_rigid(res.poses, gt) < 0.5 < ate_rigid(odo, gt)
+    flipped = check_closures(turned_at_the_guess(math.pi), src, dst, rel, guessed_steps=guessed)
+    assert not flipped.consistent.all()  # no guess is that wrong: the closures on its two sides disagree
+
+
 def test_check_closures_refuses_unknown_method_and_dof():
     gt = loop(10, laps=1)
     with pytest.raises(ValueError, match="method"):

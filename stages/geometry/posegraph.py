@@ -56,6 +56,12 @@ class Noise:
 # ATE csail 2.76 -> 0.85 m, freiburg-campus 7.37 -> 4.51 m, fhw 0.28 m either way; 3D LiDAR keeps a free step.
 PLANAR_GAP_SIGMA_T = 3.0
 PLANAR_GAP_SIGMA_R = 0.7
+# Steps that a constant-velocity model predicted (verify.link_predict_min_fit, paircheck2d.predict_links) are a
+# guess, not a measurement: about a step's deviation from the neighbours' in translation and, since outdoors the
+# matcher's rotation on such links was up to 16 degrees off (freiburg-campus, README: predicted links), 20 in
+# rotation. Still far below a flip: a corridor turned end for end stays inconsistent.
+PREDICTED_STEP_SIGMA_T = 0.5
+PREDICTED_STEP_SIGMA_R = 0.35
 
 
 def noise_from(cfg: dict) -> Noise:
@@ -164,15 +170,16 @@ def _path_length(poses: np.ndarray) -> np.ndarray:
 def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray,
                          noise: Noise, *, dof: int = 3, rotation_only: np.ndarray | None = None,
                          probability: float = 0.99, runs: np.ndarray | None = None,
-                         chunk: int = 256) -> np.ndarray:
+                         guessed: np.ndarray | None = None, chunk: int = 256) -> np.ndarray:
     """(K,K) bool: closures a and b agree with each other and the odometry between them (diagonal True).
 
     The loop a -> odometry -> b -> odometry is tested with a chi-square test (`probability`, 2 or 3 degrees
     of freedom in the plane, 6 in 3D). Its covariance: both closures' noise plus the odometry drift over the
     steps between them (s steps: s * odom_t^2 in translation, s * odom_r^2 in rotation, and the rotation
     drift acting on the lever arm: s * odom_r^2 * L^2 with L the distance spanned; a systematic heading
-    drift odom_bias_r adds (s * odom_bias_r)^2 to the rotation drift). Pairs whose frames lie in
-    different runs cannot be tested (no odometry between them) and count as consistent."""
+    drift odom_bias_r adds (s * odom_bias_r)^2 to the rotation drift; guessed (N,) bool, the steps into
+    frames that were predicted rather than measured, count at PREDICTED_STEP_SIGMA_T / _R instead). Pairs whose
+    frames lie in different runs cannot be tested (no odometry between them) and count as consistent."""
     from scipy.stats import chi2
 
     X = np.asarray(odometry, dtype=np.float64)
@@ -186,6 +193,7 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
     Wi = invert_se3(W)
     pj = X[dst, :3, 3]
     path = _path_length(X)
+    guesses = np.cumsum(np.zeros(len(X), dtype=np.int64) if guessed is None else np.asarray(guessed, dtype=np.int64))
     t_dims, r_dims = (2, 1) if dof == 3 else (3, 3)
     limit_full = chi2.ppf(probability, t_dims + r_dims)
     limit_rot = chi2.ppf(probability, r_dims)
@@ -202,9 +210,13 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
         err_r = _angle(R)
         steps = (np.abs(src[a, None] - src[None, :]) + np.abs(dst[a, None] - dst[None, :])).astype(np.float64)
         lever = np.maximum(np.abs(path[src[a], None] - path[None, src]), np.abs(path[dst[a], None] - path[None, dst]))
-        rot_drift = steps * noise.odom_r ** 2 + (steps * noise.odom_bias_r) ** 2
+        g = (np.abs(guesses[src[a], None] - guesses[None, src]) +
+             np.abs(guesses[dst[a], None] - guesses[None, dst])).astype(np.float64)  # guessed steps among them
+        rot_drift = (steps * noise.odom_r ** 2 + g * (PREDICTED_STEP_SIGMA_R ** 2 - noise.odom_r ** 2) +
+                     (steps * noise.odom_bias_r) ** 2)
         var_r = 2 * noise.closure_r ** 2 + rot_drift
-        var_t = 2 * noise.closure_t ** 2 + steps * noise.odom_t ** 2 + rot_drift * lever ** 2
+        var_t = (2 * noise.closure_t ** 2 + steps * noise.odom_t ** 2 +
+                 g * (PREDICTED_STEP_SIGMA_T ** 2 - noise.odom_t ** 2) + rot_drift * lever ** 2)
         if dof == 3:
             err_t = err_t[..., :2]
         m_r = err_r ** 2 / var_r  # in 3D, angle^2 = the squared norm of the rotation vector
@@ -317,13 +329,15 @@ def _least_squares(graph, initial, steps: np.ndarray, dof: int, chronological: b
 def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: np.ndarray, noise: Noise, *,
              dof: int = 3, rotation_only: np.ndarray | None = None, probability: float = 0.99,
              runs: np.ndarray | None = None, robust: bool = True, weak_steps: np.ndarray | None = None,
-             initial_poses: np.ndarray | None = None, mu_step: float = GNC_MU_STEP, finish: bool = True,
-             chronological: bool = True, trusted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+             guessed_steps: np.ndarray | None = None, initial_poses: np.ndarray | None = None,
+             mu_step: float = GNC_MU_STEP, finish: bool = True, chronological: bool = True,
+             trusted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(optimised poses (N,4,4), per-closure GNC weight (K,)) for odometry + closures.
 
     Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers
     (weak_steps (N-1,) True: a step the odometry does not know, e.g. no registration; it gets a loose
-    noise so that closures place the frames after it: PLANAR_GAP_SIGMA_T / _R in 3-DoF, free in 6-DoF); the
+    noise so that closures place the frames after it: PLANAR_GAP_SIGMA_T / _R in 3-DoF, free in 6-DoF;
+    guessed_steps (N-1,) True: a step predicted, not measured, PREDICTED_STEP_SIGMA_T / _R); the
     closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
     chi-square bound at `probability`. robust=False: plain Levenberg-Marquardt, every weight 1.
     initial_poses: where the solver starts (default: the odometry itself). mu_step: GNC's graduation factor.
@@ -365,11 +379,14 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     # stretch with few closures turned as a whole (freiburg-campus, README)
     unknown_step = diag(_sigmas(*((PLANAR_GAP_SIGMA_T, PLANAR_GAP_SIGMA_R) if dof == 3 else (100.0, math.pi)), dof))
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
+    guessed = np.zeros(max(n - 1, 0), dtype=bool) if guessed_steps is None else np.asarray(guessed_steps, dtype=bool)
+    guessed_step = diag(_sigmas(PREDICTED_STEP_SIGMA_T, PREDICTED_STEP_SIGMA_R, dof))
     steps = invert_se3(X[:-1]) @ X[1:]
     for i in range(n - 1):
         if runs[i] == runs[i + 1]:
             known.append(graph.size())
-            graph.add(Between(i, i + 1, _gtsam_pose(steps[i], dof), unknown_step if weak[i] else odo_noise))
+            step_noise = unknown_step if weak[i] else guessed_step if guessed[i] else odo_noise
+            graph.add(Between(i, i + 1, _gtsam_pose(steps[i], dof), step_noise))
     full = diag(_sigmas(noise.closure_t, noise.closure_r, dof))
     rot = diag(_sigmas(1e3, noise.closure_r, dof))  # translation unknown: effectively unconstrained
     closure_index = []
@@ -432,8 +449,9 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
                    noise: Noise = Noise(), dof: int = 3, method: str = "pcm+gnc",
                    rotation_only: np.ndarray | None = None, probability: float = 0.99,
                    runs: np.ndarray | None = None, weak_steps: np.ndarray | None = None,
-                   min_clique: int = 2, mu_step: float = GNC_MU_STEP, finish: bool = True,
-                   chronological: bool = True, trusted: np.ndarray | None = None) -> ConsistencyResult:
+                   guessed_steps: np.ndarray | None = None, min_clique: int = 2, mu_step: float = GNC_MU_STEP,
+                   finish: bool = True, chronological: bool = True,
+                   trusted: np.ndarray | None = None) -> ConsistencyResult:
     """Which closures are consistent with the odometry and with each other, and the optimised poses.
 
     method: "pcm+gnc" (PCM's largest consistent set, then GNC over it: a closure must pass both),
@@ -441,8 +459,9 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     loss), "none" (every closure kept; plain least squares). A PCM set smaller than `min_clique` keeps
     nothing: a lone closure cannot be checked against another; nor is a closure to a frame alone in its
     odometry segment (runs and weak_steps cut the chain) ever consistent. weak_steps (N-1,) bool: odometry steps
-    that are unknown (see optimise); PCM does not test loops across them. finish, chronological, trusted
-    (closures taken as inliers; PCM keeps them too): as in optimise."""
+    that are unknown (see optimise); PCM does not test loops across them. guessed_steps (N-1,) bool: steps
+    predicted, not measured (see optimise and pairwise_consistency). finish, chronological, trusted (closures
+    taken as inliers; PCM keeps them too): as in optimise."""
     if method not in METHODS:
         raise ValueError(f"method {method!r}: one of {', '.join(METHODS)}")
     if dof not in (3, 6):
@@ -461,10 +480,11 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     runs = np.zeros(n, dtype=np.int64) if runs is None else np.asarray(runs, dtype=np.int64)
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
     segments = odometry_segments(runs, np.concatenate([[False], weak])[:n])
+    guessed = None if guessed_steps is None else np.concatenate([[False], np.asarray(guessed_steps, dtype=bool)])[:n]
     if method in ("pcm+gnc", "pcm") and k:
         t0 = time.perf_counter()
         adjacency = pairwise_consistency(X, src, dst, Z, noise, dof=dof, rotation_only=rot_only,
-                                         probability=probability, runs=segments)
+                                         probability=probability, runs=segments, guessed=guessed)
         kept = max_clique(adjacency)
         if kept.sum() < min_clique:
             kept[:] = False
@@ -475,7 +495,7 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     sel = np.flatnonzero(kept)
     poses, w = optimise(X, src[sel], dst[sel], Z[sel], noise, dof=dof, rotation_only=rot_only[sel],
                         probability=probability, runs=runs, robust=method in ("pcm+gnc", "gnc"), weak_steps=weak,
-                        mu_step=mu_step, finish=finish, chronological=chronological,
+                        guessed_steps=guessed_steps, mu_step=mu_step, finish=finish, chronological=chronological,
                         trusted=None if trusted is None else np.asarray(trusted, dtype=bool)[sel])
     seconds["optimise"] = time.perf_counter() - t0
     weight = np.full(k, np.nan)
@@ -493,18 +513,20 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
 
 
 def check_with(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.ndarray, src: np.ndarray,
-               dst: np.ndarray, relative: np.ndarray, dof: int, trusted: np.ndarray | None = None) -> np.ndarray:
+               dst: np.ndarray, relative: np.ndarray, dof: int, trusted: np.ndarray | None = None,
+               guessed: np.ndarray | None = None) -> np.ndarray:
     """(K,) bool: the closures check_closures keeps under the consistency stage's method and noise settings
     (settings: its method, probability and noise keys), gaps (N,) the frames without a registration,
-    trusted (K,) the closures taken as inliers."""
+    trusted (K,) the closures taken as inliers, guessed (N,) the frames reached by a predicted step."""
     return check_closures(odometry, src, dst, relative, noise=noise_from(settings), dof=dof, method=settings["method"],
                           probability=settings["probability"], runs=runs, weak_steps=gaps[1:], finish=False,
-                          trusted=trusted).consistent
+                          trusted=trusted, guessed_steps=None if guessed is None else guessed[1:]).consistent
 
 
 def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.ndarray, earlier: tuple,
                pairs: np.ndarray, poses: np.ndarray, strong: np.ndarray, weak: np.ndarray, check: str = "all",
-               order: str = "together", max_gaps: int = 0) -> tuple[np.ndarray, np.ndarray]:
+               order: str = "together", max_gaps: int = 0, guessed: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """(K,) bool, (K,) bool: which of the pairs (K, 2) with relative poses (K, 4, 4), strong (over the null's
     threshold) or weak (only over its far half's), are accepted under verify.graph_check (`check`: all = the
     graph must keep every one, weak = the weak ones) and verify.graph_weak (`order`), the graph of the
@@ -512,8 +534,8 @@ def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
     judges them all; after: the strong ones first, then the weak ones against every closure kept so far taken
     as an inlier, and only where the odometry or those closures tie their frames (tied_by): a cluster of wrong
     weak pairs that agree with each other can then neither outvote the right ones nor join stretches nothing
-    else joins; max_gaps: as tied_by. The second array: the weak pairs the graph did not contradict but refused
-    because nothing ties their frames (after only)."""
+    else joins; max_gaps: as tied_by; guessed: as check_with. The second array: the weak pairs the graph did not
+    contradict but refused because nothing ties their frames (after only)."""
     earlier_src, earlier_dst, earlier_relative = earlier
     untied = np.zeros(len(strong), dtype=bool)
 
@@ -527,7 +549,7 @@ def keep_pairs(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
         if len(now):
             relative = np.concatenate([earlier_relative, poses[rows]])
             kept[now] = check_with(settings, odometry, gaps, runs, src, dst, relative, dof=3,
-                                   trusted=known)[len(src) - len(now):]
+                                   trusted=known, guessed=guessed)[len(src) - len(now):]
         if trusted is not None and len(now):
             tied = tied_by(odometry_segments(runs, gaps), pairs[now, 0], pairs[now, 1], src[known], dst[known],
                            max_gaps)

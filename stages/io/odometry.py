@@ -65,3 +65,23 @@ def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: n
     poses, gaps = chain_odometry(n, checks.column("src").to_numpy(), checks.column("dst").to_numpy(), rel, ok,
                                  runs=runs, max_gap=n)  # calibrate registered pairs up to temporal.window apart
     return poses, "registrations", gaps
+
+
+def predicted_steps(source: str, calibration: Path | None, n: int) -> np.ndarray | None:
+    """(N,) bool: frames reached from the previous one by a consecutive-scan link that calibrate predicted
+    (verify.link_predict_min_fit) rather than registered, when the odometry (odometry_of's source) is the
+    chained registrations, else None; the pose graph gives those steps a guess's noise
+    (posegraph.PREDICTED_STEP_SIGMA_T / _R)."""
+    from stages.geometry.paircheck2d import is_predicted
+
+    path = None if calibration is None else calibration / "temporal_checks.parquet"
+    if source != "registrations" or path is None or not path.is_file():
+        return None
+    out = np.zeros(n, dtype=bool)
+    checks = pq.read_table(path)
+    if "reason" not in checks.schema.names:
+        return out
+    guessed = is_predicted(checks)
+    out[checks.column("dst").to_numpy()[guessed]] = True
+    return out
+
