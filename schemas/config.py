@@ -352,8 +352,8 @@ class VerifyConfig(Section):
                                         "failed after the repair as ambiguous or too long (a corridor slid along) is "
                                         "predicted from its neighbours after the step prior (their mean step with the "
                                         "matcher's rotation, refined by ICP with a prior toward that step) and kept "
-                                        "for the odometry, not "
-                                        "the submaps, when its scan lies on the previous scan's lines at least this "
+                                        "for the odometry, at a guess's noise in the pose graph, not for the "
+                                        "submaps, when its scan lies on the previous scan's lines at least this "
                                         "share as well as at the matched pose (0.85 measured); 0 = off, the "
                                         "default: it won indoors and lost outdoors (README: predicted links)")
 

@@ -58,8 +58,8 @@ PLANAR_GAP_SIGMA_T = 3.0
 PLANAR_GAP_SIGMA_R = 0.7
 # Steps that a constant-velocity model predicted (verify.link_predict_min_fit, paircheck2d.predict_links) are a
 # guess, not a measurement: about a step's deviation from the neighbours' in translation and, since outdoors the
-# matcher's rotation on such links was up to 16 degrees off (freiburg-campus, README: predicted links), 20 in
-# rotation. Still far below a flip: a corridor turned end for end stays inconsistent.
+# matcher's rotation on such links was up to 16 degrees off (freiburg-campus, README: predicted links), 20
+# degrees in rotation. Far below a flip: closures on the two sides of a guess turned end for end disagree.
 PREDICTED_STEP_SIGMA_T = 0.5
 PREDICTED_STEP_SIGMA_R = 0.35
 

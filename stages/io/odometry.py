@@ -84,4 +84,3 @@ def predicted_steps(source: str, calibration: Path | None, n: int) -> np.ndarray
     guessed = is_predicted(checks)
     out[checks.column("dst").to_numpy()[guessed]] = True
     return out
-
