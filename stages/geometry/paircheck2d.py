@@ -22,6 +22,7 @@ import numpy as np
 import pyarrow as pa
 
 from stages.geometry import correlative as co
+from stages.geometry.link_reasons import PREDICTED_REASON, is_predicted
 from stages.geometry.submaps import build_submap, chain_links, se2_inv
 
 # A consecutive-scan registration scoring lower ends the submap chain there (CARMEN fhw / freiburg-campus:
@@ -62,7 +63,6 @@ LINK_MAX_STEP_RATIO = 2.0
 # A link still failed after the repair is predicted from its neighbours (predict_links): the mean step of up to
 # LINK_PREDICT_NEIGHBOURS links that hold within two links of it, each side first.
 LINK_PREDICT_NEIGHBOURS = 2
-PREDICTED_REASON = "predicted from the neighbouring links"
 REASON_SETTINGS = {  # what a user can change when many frames fail for this reason
     "too few points": "ingest.planar_voxel (smaller) or verify.min_points",
     "weak registration": "verify.search_window (consecutive scans farther apart than the window?)",
@@ -412,11 +412,6 @@ def refine_link_with_prior(scan: np.ndarray, query: np.ndarray, start: np.ndarra
     reach = float(np.linalg.norm(scan, axis=1).max()) if len(scan) else 0.0
     fit_reference, fit_refined = co.line_fit(query, fld, np.stack([reference, refined]), p.inlier_distance, reach)
     return refined, float(fit_reference), float(fit_refined)
-
-
-def is_predicted(links: pa.Table) -> np.ndarray:
-    """(L,) bool: the links predict_links predicted (ok, with a reason that says so)."""
-    return np.array([r.startswith(PREDICTED_REASON) for r in links.column("reason").to_pylist()], dtype=bool)
 
 
 def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step: float = float("inf")

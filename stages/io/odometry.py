@@ -72,7 +72,7 @@ def predicted_steps(source: str, calibration: Path | None, n: int) -> np.ndarray
     (verify.link_predict_min_fit) rather than registered, when the odometry (odometry_of's source) is the
     chained registrations, else None; the pose graph gives those steps a guess's noise
     (posegraph.PREDICTED_STEP_SIGMA_T / _R)."""
-    from stages.geometry.paircheck2d import is_predicted
+    from stages.geometry.link_reasons import is_predicted
 
     path = None if calibration is None else calibration / "temporal_checks.parquet"
     if source != "registrations" or path is None or not path.is_file():

@@ -1,0 +1,13 @@
+"""What a consecutive-scan link's reason says, for the stages that read calibrate's temporal_checks.parquet
+without its matcher (the odometry's pose graph reads which steps were predicted): kept apart from
+paircheck2d so that those stages do not depend on the pair checks' code."""
+from __future__ import annotations
+
+import numpy as np
+
+PREDICTED_REASON = "predicted from the neighbouring links"  # paircheck2d.predict_links
+
+
+def is_predicted(links) -> np.ndarray:
+    """(L,) bool: the links of a temporal_checks table (pyarrow) that predict_links predicted."""
+    return np.array([r.startswith(PREDICTED_REASON) for r in links.column("reason").to_pylist()], dtype=bool)
