@@ -495,8 +495,7 @@ def refine_links_chunk(task: dict) -> list[tuple[list[float], bool]]:
 
 def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executor=None,
                      max_step: float = float("inf")) -> tuple[pa.Table, dict]:
-    """Every link that holds (the predicted ones aside), refined again by ICP with a prior toward the
-    sequence's typical step.
+    """Every link that holds, refined again by ICP with a prior toward the sequence's typical step.
 
     In a corridor whose ends lie out of range two consecutive scans fit at every shift along it, and the
     search ended near no motion at all: on aces 40 of the 313 links were more than 0.3 m or 3 degrees off the
@@ -506,8 +505,7 @@ def apply_step_prior(store: PlanarStore, links: pa.Table, weight: float, executo
     step = typical_step(links) if weight > 0 else None
     if step is None:
         return links, {"link_step_prior": None}
-    # predicted links were refined toward their neighbours' step already, which follows the robot's speed
-    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~is_predicted(links)
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     src = links.column("src").to_numpy()
     poses = links.column("relative_pose").to_pylist()
     rows = np.flatnonzero(ok)
