@@ -327,14 +327,18 @@ def check_icp(points, poses, pairs, workers: int, derived: bool = False) -> dict
 
 def _corr_prepare(points, link_min: float, radius: float, max_frames: int, params: dict | None = None,
                   link_handling: bool = True, voxel: float | None = None, link_voxel: float | None = None,
-                  link_predict: float | None = None) -> dict:
+                  link_predict: float | None = None, oracle_poses: np.ndarray | None = None,
+                  submap_refine: bool | None = None) -> dict:
     """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields.
 
     link_handling: the links as calibrate leaves them (paircheck2d.settle_links: weak, ambiguous and over-long
     links fail, failed ones are repaired against submaps, the rest refined with the step prior); False: the
     scan-to-scan links, failed below link_min only. voxel: ingest.planar_voxel (None: derived); link_voxel:
     the links registered at this voxel instead (an experiment: pairs at one grid, links at another);
-    link_predict: verify.link_predict_min_fit (None: the default)."""
+    link_predict: verify.link_predict_min_fit (None: the default); submap_refine: verify.link_submap_refine
+    (None: the default). oracle_poses: a ceiling, not a check: every
+    link set to the corrected poses' step and held, so the submaps (and the graph tier's odometry) are as good
+    as the ground truth makes them."""
     from types import SimpleNamespace
 
     import pyarrow as pa
@@ -369,12 +373,19 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
         store = SimpleNamespace(frames=len(scans), scan=scans.__getitem__, params=p,
                                 meta={"sensor_settings": derived})
         defaults = VerifyConfig()
+        refine = defaults.link_submap_refine if submap_refine is None else submap_refine
+        refine = (radius, max_frames) if refine else (0.0, 0)  # as calibrate: the submaps the pairs are checked with
         table, _ = settle_links(store, table, defaults.link_repair, defaults.link_step_prior,
-                                predict_min_fit=defaults.link_predict_min_fit if link_predict is None else link_predict)
+                                predict_min_fit=defaults.link_predict_min_fit if link_predict is None else link_predict,
+                                refine_radius=refine[0], refine_max_frames=refine[1])
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
     link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     guessed = is_predicted(table)  # these carry the odometry but end the submaps, as in calibrate (write_submaps)
+    if oracle_poses is not None:
+        steps = np.linalg.inv(oracle_poses[:-1]) @ oracle_poses[1:]
+        links = steps[:, [0, 1, 3]][:, :, [0, 1, 3]]
+        link_ok, guessed = np.ones(len(links), dtype=bool), np.zeros(len(links), dtype=bool)
     derived, p, scans, queries = pair_state
     return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
             "submap_ok": link_ok & ~guessed, "links_predicted": int(guessed.sum()),
@@ -522,7 +533,8 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                       graph_max_gaps: int | None = None, polish_radius: float | None = None,
                       polish_max_frames: int | None = None, both_ways: bool = False,
                       voxel: float | None = None, link_voxel: float | None = None,
-                      link_predict: float | None = None) -> dict:
+                      link_predict: float | None = None, oracle_links: bool = False,
+                      submap_refine: bool | None = None) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
@@ -541,7 +553,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     params = {"window": defaults.search_window, **(params or {})}
     t0 = time.perf_counter()
     state = _corr_prepare(points, link_min, radius, max_frames, params, link_handling, voxel, link_voxel,
-                          link_predict)
+                          link_predict, poses if oracle_links else None, submap_refine)
     state["query"] = query
     state["symmetric"] = symmetric
     for i in np.unique(pairs).tolist():  # submaps (cached per frame, as calibrate would)
@@ -767,6 +779,11 @@ def main(argv=None) -> None:
                         "verify.link_predict_min_fit for the temporal links (default: the pipeline's)")
     parser.add_argument("--both-ways", action="store_true", help="correlative: also search a's submap into b's "
                         "for the pairs over the far half's threshold and count those whose two directions agree")
+    parser.add_argument("--submap-refine", choices=("on", "off"), default=None, help="correlative: "
+                        "verify.link_submap_refine for the temporal links (default: the pipeline's)")
+    parser.add_argument("--oracle-links", action="store_true", help="correlative: a ceiling, not a check: the "
+                        "temporal links set to the corrected poses' steps, so the submaps are as good as the "
+                        "ground truth makes them")
     parser.add_argument("--tag", default="", help="suffix of the check name in the results (variants)")
     args = parser.parse_args(argv)
     if not DATA.is_dir():
@@ -785,6 +802,8 @@ def main(argv=None) -> None:
                        "polish_radius": args.polish_radius, "polish_max_frames": args.polish_max_frames,
                        "both_ways": args.both_ways, "voxel": args.voxel,
                        "link_voxel": args.link_voxel, "link_predict": args.link_predict,
+                       "oracle_links": args.oracle_links,
+                       "submap_refine": None if args.submap_refine is None else args.submap_refine == "on",
                        **({"score_key": args.score} if args.score else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag

@@ -348,6 +348,11 @@ class VerifyConfig(Section):
                                    "its confident links), of this weight: a 1 m deviation costs as much as one of "
                                    "256 scan points 1 m off its wall; decides along corridors, where the walls "
                                    "say nothing; 0 = off (README: links that hold where the scans do not)")
+    link_submap_refine: bool = Field(True, description="2D laser: last, every consecutive-scan link that holds is "
+                                     "refined, in time order, by ICP of the later scan against the submap of the "
+                                     "earlier frame and the frames before it (submap_radius, submap_max_frames), "
+                                     "built from the links refined so far: a scan-to-map front end, whose links "
+                                     "drift less than scan-to-scan ones (README: links refined against submaps)")
     link_predict_min_fit: float = Field(0.0, ge=0, le=1, description="2D laser: a consecutive-scan link still "
                                         "failed after the repair as ambiguous or too long (a corridor slid along) is "
                                         "predicted from its neighbours after the step prior (their mean step with the "

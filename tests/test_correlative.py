@@ -17,8 +17,8 @@ import pytest
 from stages.geometry import correlative as co
 from stages.geometry.paircheck2d import (LINK_MAX_STEP_RATIO, LINK_REPAIR_MIN_MARGIN, NULL_NEAR_WINDOW, NULL_SEED,
                                          apply_step_prior, failure_warning, far_apart, mark_weak_links, null_pairs,
-                                         null_threshold, planar_schema, predict_links, repair_links,
-                                         settle_links)
+                                         null_threshold, planar_schema, predict_links,
+                                         refine_links_against_submaps, repair_links, settle_links)
 from stages.geometry.sensor_settings import derive_settings, measure_scans
 from stages.geometry.submaps import build_submap, se2, se2_inv, submap_members, transform_xy, voxelise_xy
 
@@ -327,6 +327,31 @@ def test_a_failed_link_is_predicted_from_neighbours_the_step_prior_has_refined()
     assert settled.column("reason").to_pylist()[33].startswith("predicted from the neighbouring links")
     poses = np.array(settled.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
     np.testing.assert_allclose(poses[30:, 0, 3], 1.0, atol=0.1)
+
+
+def test_links_refined_against_the_submap_of_the_frames_before_them(world):
+    _, poses, scans = world
+    scans = scans[:24]
+    store = _planar_store(scans)
+    truth = np.stack([se2_inv(se2(*poses[k])) @ se2(*poses[k + 1]) for k in range(len(scans) - 1)])
+    rel = truth.copy()
+    for k in (5, 11, 17):  # held, but off as a scan-to-scan registration can be
+        rel[k] = rel[k] @ se2(0.25, -0.15, math.radians(2.5))
+    rel[8] = rel[8] @ se2(0.25, -0.15, math.radians(2.5))  # a prediction: a guess, left as it is
+    table = _links_table(rel, np.ones(len(rel), bool))
+    reasons = table.column("reason").to_pylist()
+    reasons[8] = "predicted from the neighbouring links (line fit 0.90, matched 0.80)"
+    table = table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
+    refined, count = refine_links_against_submaps(store, table, radius=10.0, max_frames=12)
+    out = np.array(refined.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
+    error = np.stack([se2_inv(t) @ co.to_3x3(o) for t, o in zip(truth, out)])
+    shift, turn = np.hypot(error[:, 0, 2], error[:, 1, 2]), np.degrees(np.abs(np.arctan2(error[:, 1, 0], error[:, 0, 0])))
+    exact = np.setdiff1d(np.arange(1, len(rel)), [5, 8, 11, 17])  # link 0: frame 0's submap is its one scan
+    assert (shift[[5, 11, 17]] < 0.05).all() and (turn[[5, 11, 17]] < 0.5).all()
+    assert (shift[exact] < 0.05).all() and (turn[exact] < 0.5).all()
+    np.testing.assert_allclose(out[[0, 8]], np.array(table.column("relative_pose").to_pylist()).reshape(-1, 4, 4)[[0, 8]])
+    assert count >= 3 and refined.column("ok").to_pylist() == table.column("ok").to_pylist()
+    assert np.allclose(refined.column("yaw").to_numpy(), np.arctan2(out[:, 1, 0], out[:, 0, 0]))
 
 
 def test_the_step_prior_does_not_move_a_robot_that_stood_still():

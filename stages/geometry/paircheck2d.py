@@ -63,6 +63,10 @@ LINK_MAX_STEP_RATIO = 2.0
 # A link still failed after the repair is predicted from its neighbours (predict_links): the mean step of up to
 # LINK_PREDICT_NEIGHBOURS links that hold within two links of it, each side first.
 LINK_PREDICT_NEIGHBOURS = 2
+# A link refined against the submap of the frames before it (refine_links_against_submaps) keeps the refinement
+# only within this of its own pose: farther, ICP left the basin the link's search found, and the link stays.
+LINK_SUBMAP_MAX_SHIFT = 1.0  # metres
+LINK_SUBMAP_MAX_TURN_DEG = 10.0
 REASON_SETTINGS = {  # what a user can change when many frames fail for this reason
     "too few points": "ingest.planar_voxel (smaller) or verify.min_points",
     "weak registration": "verify.search_window (consecutive scans farther apart than the window?)",
@@ -461,6 +465,50 @@ def predict_links(store: PlanarStore, links: pa.Table, min_fit: float, max_step:
     return pa.table(rows, schema=links.schema), count
 
 
+def refine_links_against_submaps(store: PlanarStore, links: pa.Table, radius: float, max_frames: int,
+                                 max_step: float = float("inf")) -> tuple[pa.Table, int]:
+    """Every link that holds refined again, in time order, by point-to-line ICP of scan k+1 against the submap
+    of scan k and the frames before it (radius metres of travel, max_frames frames), built from the links
+    already refined: a scan-to-map front end, as Cartographer's local SLAM matches each scan against its
+    submap. Two scans share a part of the scene; the frames swept before hold more of what the next one sees,
+    so each link errs less and the errors do not add up along the chain the submaps and the odometry are built
+    from (CARMEN, README: links refined against submaps). The refinement is kept when the scan lies on the
+    submap's lines better than at the link's own pose, within LINK_SUBMAP_MAX_SHIFT / _MAX_TURN_DEG of it and
+    max_step long. Predicted links are neither refined nor put into the submaps (write_submaps). Returns
+    (links, how many were refined)."""
+    n = store.frames
+    src = links.column("src").to_numpy()
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool) & ~is_predicted(links)
+    poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    chain, chain_ok = chain_links(n, src, poses, ok, planar=True)
+    row_of = {int(k): r for r, k in enumerate(src.tolist())}
+    scans = [store.scan(i) for i in range(n)]
+    voxel = store.meta["sensor_settings"]["voxel"]
+    p = store.params
+    refined_count = 0
+    for k in np.flatnonzero(chain_ok).tolist():
+        before = chain_ok.copy()
+        before[k:] = False  # the frames up to k, along the links refined so far
+        pts, members = build_submap(k, scans, chain, before, radius=radius, max_frames=max_frames, voxel=voxel)
+        query = scans[k + 1]
+        if len(members) < 2 or len(query) < p.min_points:  # the scan alone: the link's own check
+            continue
+        fld = co.likelihood_field(pts, p)
+        start = chain[k]
+        refined = co.icp_point_to_line(co._subsample(query, 256), fld, start, p.inlier_distance, p.icp_iterations)
+        reach = float(np.linalg.norm(pts, axis=1).max())
+        fit_start, fit_refined = co.line_fit(query, fld, np.stack([start, refined]), p.inlier_distance, reach)
+        step = se2_inv(start) @ refined
+        if (fit_refined <= fit_start or np.hypot(*step[:2, 2]) > LINK_SUBMAP_MAX_SHIFT
+                or abs(math.degrees(math.atan2(step[1, 0], step[0, 0]))) > LINK_SUBMAP_MAX_TURN_DEG
+                or np.hypot(*refined[:2, 2]) > max_step):
+            continue
+        chain[k] = refined
+        poses[row_of[k]] = co.to_4x4(refined)
+        refined_count += 1
+    return with_relative_poses(links, poses), refined_count
+
+
 def typical_step(links: pa.Table) -> np.ndarray | None:
     """(2,) the median translation of the links that beat every other pose by LINK_REPAIR_MIN_MARGIN, in the
     earlier scan's frame (about 1 m straight ahead on the CARMEN logs), or None with fewer than
@@ -542,13 +590,15 @@ def mark_long_links(links: pa.Table, max_step: float) -> pa.Table:
 
 
 def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: float, executor=None,
-                 predict_min_fit: float = 0.0) -> tuple[pa.Table, dict]:
+                 predict_min_fit: float = 0.0, refine_radius: float = 0.0,
+                 refine_max_frames: int = 0) -> tuple[pa.Table, dict]:
     """The consecutive-scan links as the submaps and the odometry use them: weak and ambiguous ones fail
     (mark_weak_links), so do those longer than LINK_MAX_STEP_RATIO typical steps (mark_long_links), the
     failures are tried again against submaps (repair_links, when repair), every link that holds is refined with
     the step prior (apply_step_prior, weight step_prior, within the same step limit), and those still failed
-    are predicted from their refined neighbours (predict_links, when predict_min_fit > 0). Returns (links,
-    summary)."""
+    are predicted from their refined neighbours (predict_links, when predict_min_fit > 0); last, every link
+    that holds is refined against the submap of the frames before it (refine_links_against_submaps, when
+    refine_radius > 0 and refine_max_frames > 0). Returns (links, summary)."""
     links = mark_weak_links(links)
     step = typical_step(links)
     max_step = float("inf") if step is None else LINK_MAX_STEP_RATIO * float(np.hypot(*step))
@@ -558,7 +608,10 @@ def settle_links(store: PlanarStore, links: pa.Table, repair: bool, step_prior: 
     links, summary = apply_step_prior(store, links, step_prior, executor, max_step)
     # after the prior: a corridor's neighbours otherwise hold their no-motion steps (aces, ingest.min_turn 30)
     links, predicted_count = predict_links(store, links, predict_min_fit, max_step)
+    links, submap_refined = (refine_links_against_submaps(store, links, refine_radius, refine_max_frames, max_step)
+                             if refine_radius > 0 and refine_max_frames > 0 else (links, 0))
     return links, {"links_repaired": repaired, "links_predicted": predicted_count,
+                   "links_refined_against_submaps": submap_refined,
                    "link_max_step": round(max_step, 3) if np.isfinite(max_step) else None,
                    **summary}
 
@@ -624,7 +677,9 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
                         progress, "consecutive scans")
     links, link_summary = settle_links(store, links, bool(verify_cfg["link_repair"]),
                                        float(verify_cfg["link_step_prior"]), executor,
-                                       float(verify_cfg["link_predict_min_fit"]))
+                                       float(verify_cfg["link_predict_min_fit"]),
+                                       *((float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]))
+                                         if verify_cfg["link_submap_refine"] else (0.0, 0)))
     pq.write_table(links, out / "temporal_checks.parquet")
     summary = write_submaps(store, links, float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]),
                             out)
