@@ -450,6 +450,36 @@ def graph_keeps(state, pairs: np.ndarray, transform: np.ndarray, strong: np.ndar
                       max_gaps, guessed)[0]
 
 
+LINK_DRIFT_TRAVEL = 20.0  # metres: about the span of two submaps of verify.submap_radius
+
+
+def link_figures(state, poses: np.ndarray) -> dict:
+    """How far the links the submaps are built from are off the corrected poses: held links more than
+    POSE_OK_M / POSE_OK_DEG off, and the drift of the chain over LINK_DRIFT_TRAVEL metres of travel (from
+    every 5th frame whose chain holds that far: median and 90th percentile of the translation and rotation
+    error of the chained pose against the corrected one). A submap is as sharp as its chain."""
+    truth = np.linalg.inv(poses[:-1]) @ poses[1:]
+    truth = truth[:, [0, 1, 3]][:, :, [0, 1, 3]]
+    links, held = state["links"], state["submap_ok"]
+    err = np.einsum("kij,kjl->kil", np.linalg.inv(truth), links)
+    off = held & ((np.hypot(err[:, 0, 2], err[:, 1, 2]) > POSE_OK_M)
+                  | (np.degrees(np.abs(np.arctan2(err[:, 1, 0], err[:, 0, 0]))) > POSE_OK_DEG))
+    step = np.hypot(truth[:, 0, 2], truth[:, 1, 2])
+    drift = []
+    for i in range(0, len(links), 5):
+        chained, true, travel, k = np.eye(3), np.eye(3), 0.0, i
+        while k < len(links) and held[k] and travel < LINK_DRIFT_TRAVEL:
+            chained, true, travel, k = chained @ links[k], true @ truth[k], travel + step[k], k + 1
+        if travel >= LINK_DRIFT_TRAVEL:
+            d = np.linalg.inv(true) @ chained
+            drift.append((np.hypot(d[0, 2], d[1, 2]), np.degrees(abs(np.arctan2(d[1, 0], d[0, 0])))))
+    drift = np.asarray(drift).reshape(-1, 2)
+    q = (lambda col, at: round(float(np.quantile(drift[:, col], at)), 3)) if len(drift) else (lambda col, at: None)
+    return {"links_held_off": int(off.sum()), "links_failed": int((~held).sum()),
+            "link_drift_20m": {"chains": len(drift), "m_median": q(0, 0.5), "m_p90": q(0, 0.9),
+                               "deg_median": q(1, 0.5), "deg_p90": q(1, 0.9)}}
+
+
 def _value(res: dict, key: str) -> float:
     """A check result's score: likelihood, score (share within inlier_distance) or margin = likelihood minus
     the likelihood at the best other pose (what verify scores under the null rule, paircheck2d.submap_score)."""
@@ -644,6 +674,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
             "inlier_share": np.array([r["score"] if r["ok"] else 0.0 for r in res]),
             "null_quantiles": np.round(np.quantile(null_scores, [0.5, 0.9, 0.99, 1.0]), 4).tolist(),
             "links_ok": round(float(state["link_ok"].mean()), 4), "links_predicted": state["links_predicted"],
+            **link_figures(state, poses),
             "settings": {**state["derived"], "radius": radius, "max_frames": max_frames, "link_min": link_min,
                          "false_accept_rate": false_accept_rate, "score": score_key, "query": query, "symmetric": symmetric,
                          "window": state["p"].window, "angle_step_deg": state["p"].angle_step_deg}}
@@ -739,7 +770,7 @@ def evaluate(name: str, log: str, points, poses, workers: int, **kwargs) -> dict
     if "shared_view" in res:
         row.update(view_figures(res, poses, pairs, label, kind))
     for key in ("null", "threshold", "threshold_likelihood", "null_quantiles", "null_quantiles_likelihood", "links_ok",
-                "links_predicted"):
+                "links_predicted", "links_held_off", "links_failed", "link_drift_20m"):
         if key in res:
             row[key] = res[key]
     return row
