@@ -373,11 +373,11 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
         store = SimpleNamespace(frames=len(scans), scan=scans.__getitem__, params=p,
                                 meta={"sensor_settings": derived})
         defaults = VerifyConfig()
-        refine = defaults.link_submap_refine if submap_refine is None else submap_refine
-        refine = (radius, max_frames) if refine else (0.0, 0)  # as calibrate: the submaps the pairs are checked with
+        refined = defaults.link_submap_refine if submap_refine is None else submap_refine
         table, _ = settle_links(store, table, defaults.link_repair, defaults.link_step_prior,
                                 predict_min_fit=defaults.link_predict_min_fit if link_predict is None else link_predict,
-                                refine_radius=refine[0], refine_max_frames=refine[1])
+                                # as calibrate: against submaps as large as those the pairs are checked with
+                                refine_radius=radius if refined else 0.0, refine_max_frames=max_frames if refined else 0)
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
     link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
@@ -458,22 +458,25 @@ def link_figures(state, poses: np.ndarray) -> dict:
     POSE_OK_M / POSE_OK_DEG off, and the drift of the chain over LINK_DRIFT_TRAVEL metres of travel (from
     every 5th frame whose chain holds that far: median and 90th percentile of the translation and rotation
     error of the chained pose against the corrected one). A submap is as sharp as its chain."""
+    from stages.geometry.se3 import planar_pose_error
+
+    held = state["submap_ok"]
+    links = np.tile(np.eye(4), (len(state["links"]), 1, 1))
+    links[:, :2, :2], links[:, :2, 3] = state["links"][:, :2, :2], state["links"][:, :2, 2]
+    k = np.arange(len(links))
+    t_err, r_err = pose_errors(poses, np.stack([k, k + 1], axis=1), links)
+    off = held & ((t_err > POSE_OK_M) | (r_err > POSE_OK_DEG))
     truth = np.linalg.inv(poses[:-1]) @ poses[1:]
-    truth = truth[:, [0, 1, 3]][:, :, [0, 1, 3]]
-    links, held = state["links"], state["submap_ok"]
-    err = np.einsum("kij,kjl->kil", np.linalg.inv(truth), links)
-    off = held & ((np.hypot(err[:, 0, 2], err[:, 1, 2]) > POSE_OK_M)
-                  | (np.degrees(np.abs(np.arctan2(err[:, 1, 0], err[:, 0, 0]))) > POSE_OK_DEG))
-    step = np.hypot(truth[:, 0, 2], truth[:, 1, 2])
-    drift = []
+    step = np.hypot(truth[:, 0, 3], truth[:, 1, 3])
+    chains, trues = [], []
     for i in range(0, len(links), 5):
-        chained, true, travel, k = np.eye(3), np.eye(3), 0.0, i
+        chained, true, travel, k = np.eye(4), np.eye(4), 0.0, i
         while k < len(links) and held[k] and travel < LINK_DRIFT_TRAVEL:
             chained, true, travel, k = chained @ links[k], true @ truth[k], travel + step[k], k + 1
         if travel >= LINK_DRIFT_TRAVEL:
-            d = np.linalg.inv(true) @ chained
-            drift.append((np.hypot(d[0, 2], d[1, 2]), np.degrees(abs(np.arctan2(d[1, 0], d[0, 0])))))
-    drift = np.asarray(drift).reshape(-1, 2)
+            chains.append(chained)
+            trues.append(true)
+    drift = np.stack(planar_pose_error(np.reshape(chains, (-1, 4, 4)), np.reshape(trues, (-1, 4, 4))), axis=1)
     q = (lambda col, at: round(float(np.quantile(drift[:, col], at)), 3)) if len(drift) else (lambda col, at: None)
     return {"links_held_off": int(off.sum()), "links_failed": int((~held).sum()),
             "link_drift_20m": {"chains": len(drift), "m_median": q(0, 0.5), "m_p90": q(0, 0.9),

@@ -187,6 +187,19 @@ def _links_table(rel: np.ndarray, ok: np.ndarray, margin: np.ndarray | None = No
     return pa.table({name: pa.array(columns[name], schema.field(name).type) for name in schema.names}, schema=schema)
 
 
+def _with_reasons(table: pa.Table, reasons: dict[int, str]) -> pa.Table:
+    """The link table with the reasons of some rows ({row: reason}) replaced."""
+    column = table.column("reason").to_pylist()
+    for row, reason in reasons.items():
+        column[row] = reason
+    return table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(column, pa.string()))
+
+
+def _true_links(poses: np.ndarray, frames: int) -> np.ndarray:
+    """(frames - 1, 3, 3) the steps between the first frames of the (N, 3) x, y, yaw poses."""
+    return np.stack([se2_inv(se2(*poses[k])) @ se2(*poses[k + 1]) for k in range(frames - 1)])
+
+
 def _planar_store(ranges: list) -> SimpleNamespace:
     """What the link functions read of a PlanarStore: the frame count, each scan's points, the matcher."""
     return SimpleNamespace(frames=len(ranges), scan=lambda i: scan_points(ranges[i])[:, :2], params=_params(ranges),
@@ -207,7 +220,7 @@ def test_a_failed_link_is_repaired_against_a_submap(world):
     _, poses, scans = world
     scans = scans[:24]
     store = _planar_store(scans)
-    truth = np.stack([se2_inv(se2(*poses[k])) @ se2(*poses[k + 1]) for k in range(len(scans) - 1)])
+    truth = _true_links(poses, len(scans))
     ok = np.ones(len(truth), bool)
     ok[10] = False  # failed: the identity in its place
     rel = truth.copy()
@@ -232,7 +245,7 @@ def test_a_link_too_long_for_the_robot_fails_and_is_repaired(world):
     _, poses, scans = world
     scans = scans[:30]
     store = _planar_store(scans)
-    truth = np.stack([se2_inv(se2(*poses[k])) @ se2(*poses[k + 1]) for k in range(len(scans) - 1)])
+    truth = _true_links(poses, len(scans))
     rel = truth.copy()
     rel[12] = se2(4.0, 0.5, 0.0)  # a corridor slid by 3 m: fits, and even looks confident
     settled, summary = settle_links(store, _links_table(rel, np.ones(len(rel), bool), np.full(len(rel), 0.3)),
@@ -287,10 +300,8 @@ def test_a_link_that_slid_along_a_corridor_is_predicted_from_its_neighbours():
     ok = np.ones(25, bool)
     rel[12], ok[12] = se2(2.6, 0.0, 0.0), False  # the search slid 1.6 m too far and the step limit failed it
     rel[18], ok[18] = se2(0.0, 0.0, 0.0), False  # scored too little: its rotation is not trusted either
-    table = _links_table(rel, ok)
-    reasons = table.column("reason").to_pylist()
-    reasons[12], reasons[18] = "implausible step (2.600 m > 2.000 m)", "weak registration (score 0.30 < 0.45)"
-    table = table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
+    table = _with_reasons(_links_table(rel, ok), {12: "implausible step (2.600 m > 2.000 m)",
+                                                  18: "weak registration (score 0.30 < 0.45)"})
     predicted, count = predict_links(store, table, min_fit=0.85, max_step=2.0)
     assert count == 1 and predicted.column("ok").to_pylist() == [True] * 18 + [False] + [True] * 6
     row = predicted.slice(12, 1).to_pylist()[0]
@@ -305,9 +316,8 @@ def test_a_link_that_slid_along_a_corridor_is_predicted_from_its_neighbours():
                         (1.4, 1.5, 60.0, 1.5)])
     near_store = _planar_store([ray_cast(0.0, 0.0, 0.0, doorway, max_range=8.0)] * 4)  # the robot stood there
     stood = np.stack([se2(1.2, 0.0, 0.0), np.eye(3), se2(1.2, 0.0, 0.0)])  # its neighbours: a metre per link
-    doubtful = _links_table(stood, np.array([True, False, True]))
-    doubtful = doubtful.set_column(doubtful.schema.get_field_index("reason"), "reason",
-                                   pa.array(["", "weak registration (score 0.55, margin 0.01 < 0.1: ambiguous)", ""]))
+    doubtful = _with_reasons(_links_table(stood, np.array([True, False, True])),
+                             {1: "weak registration (score 0.55, margin 0.01 < 0.1: ambiguous)"})
     kept, count = predict_links(near_store, doubtful, min_fit=0.85)
     assert count == 0 and kept.column("ok").to_pylist() == [True, False, True]
 
@@ -333,15 +343,13 @@ def test_links_refined_against_the_submap_of_the_frames_before_them(world):
     _, poses, scans = world
     scans = scans[:24]
     store = _planar_store(scans)
-    truth = np.stack([se2_inv(se2(*poses[k])) @ se2(*poses[k + 1]) for k in range(len(scans) - 1)])
+    truth = _true_links(poses, len(scans))
     rel = truth.copy()
     for k in (5, 11, 17):  # held, but off as a scan-to-scan registration can be
         rel[k] = rel[k] @ se2(0.25, -0.15, math.radians(2.5))
     rel[8] = rel[8] @ se2(0.25, -0.15, math.radians(2.5))  # a prediction: a guess, left as it is
-    table = _links_table(rel, np.ones(len(rel), bool))
-    reasons = table.column("reason").to_pylist()
-    reasons[8] = "predicted from the neighbouring links (line fit 0.90, matched 0.80)"
-    table = table.set_column(table.schema.get_field_index("reason"), "reason", pa.array(reasons, pa.string()))
+    table = _with_reasons(_links_table(rel, np.ones(len(rel), bool)),
+                          {8: "predicted from the neighbouring links (line fit 0.90, matched 0.80)"})
     refined, count = refine_links_against_submaps(store, table, radius=10.0, max_frames=12)
     out = np.array(refined.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
     error = np.stack([se2_inv(t) @ co.to_3x3(o) for t, o in zip(truth, out)])
