@@ -328,7 +328,7 @@ def check_icp(points, poses, pairs, workers: int, derived: bool = False) -> dict
 def _corr_prepare(points, link_min: float, radius: float, max_frames: int, params: dict | None = None,
                   link_handling: bool = True, voxel: float | None = None, link_voxel: float | None = None,
                   link_predict: float | None = None, oracle_poses: np.ndarray | None = None,
-                  submap_refine: bool | None = None) -> dict:
+                  submap_refine: bool | None = None, bridge: bool | None = None) -> dict:
     """Per-frame work of the correlative check: settings, voxelised scans, temporal links, submap fields.
 
     link_handling: the links as calibrate leaves them (paircheck2d.settle_links: weak, ambiguous and over-long
@@ -336,7 +336,7 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     scan-to-scan links, failed below link_min only. voxel: ingest.planar_voxel (None: derived); link_voxel:
     the links registered at this voxel instead (an experiment: pairs at one grid, links at another);
     link_predict: verify.link_predict_min_fit (None: the default); submap_refine: verify.link_submap_refine
-    (None: the default). oracle_poses: a ceiling, not a check: every
+    (None: the default); bridge: verify.link_bridge (None: the default). oracle_poses: a ceiling, not a check: every
     link set to the corrected poses' step and held, so the submaps (and the graph tier's odometry) are as good
     as the ground truth makes them."""
     from types import SimpleNamespace
@@ -345,7 +345,8 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
 
     from schemas.config import VerifyConfig
     from stages.geometry import correlative as co
-    from stages.geometry.paircheck2d import append_check_row, planar_schema, is_predicted, settle_links
+    from stages.geometry.paircheck2d import (append_check_row, bridge_links, planar_schema, is_predicted,
+                                             settle_links)
     from stages.geometry.sensor_settings import derive_settings, measure_scans
     from stages.geometry.submaps import voxelise_xy
 
@@ -378,6 +379,8 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
                                 predict_min_fit=defaults.link_predict_min_fit if link_predict is None else link_predict,
                                 # as calibrate: against submaps as large as those the pairs are checked with
                                 refine_radius=radius if refined else 0.0, refine_max_frames=max_frames if refined else 0)
+        if defaults.link_bridge if bridge is None else bridge:
+            table, _ = bridge_links(table)
     poses = np.array(table.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
     links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
     link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
@@ -567,7 +570,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
                       polish_max_frames: int | None = None, both_ways: bool = False,
                       voxel: float | None = None, link_voxel: float | None = None,
                       link_predict: float | None = None, oracle_links: bool = False,
-                      submap_refine: bool | None = None) -> dict:
+                      submap_refine: bool | None = None, bridge: bool | None = None) -> dict:
     """Arguments left None take the pipeline's defaults (schemas.config.VerifyConfig: null, false_accept_rate,
     null_pairs, submap_radius, submap_max_frames; search_window via MatchParams). null: mirror / far as
     verify.null; mirror-bench = the bench pairs themselves with the query mirrored."""
@@ -586,7 +589,7 @@ def check_correlative(points, poses, pairs, workers: int, null: str | None = Non
     params = {"window": defaults.search_window, **(params or {})}
     t0 = time.perf_counter()
     state = _corr_prepare(points, link_min, radius, max_frames, params, link_handling, voxel, link_voxel,
-                          link_predict, poses if oracle_links else None, submap_refine)
+                          link_predict, poses if oracle_links else None, submap_refine, bridge)
     state["query"] = query
     state["symmetric"] = symmetric
     for i in np.unique(pairs).tolist():  # submaps (cached per frame, as calibrate would)
@@ -815,6 +818,8 @@ def main(argv=None) -> None:
                         "for the pairs over the far half's threshold and count those whose two directions agree")
     parser.add_argument("--submap-refine", choices=("on", "off"), default=None, help="correlative: "
                         "verify.link_submap_refine for the temporal links (default: the pipeline's)")
+    parser.add_argument("--bridge", choices=("on", "off"), default=None, help="correlative: verify.link_bridge "
+                        "for the temporal links (default: the pipeline's)")
     parser.add_argument("--oracle-links", action="store_true", help="correlative: a ceiling, not a check: the "
                         "temporal links set to the corrected poses' steps, so the submaps are as good as the "
                         "ground truth makes them")
@@ -838,6 +843,7 @@ def main(argv=None) -> None:
                        "link_voxel": args.link_voxel, "link_predict": args.link_predict,
                        "oracle_links": args.oracle_links,
                        "submap_refine": None if args.submap_refine is None else args.submap_refine == "on",
+                       "bridge": None if args.bridge is None else args.bridge == "on",
                        **({"score_key": args.score} if args.score else {})} if name == "correlative" else {})
             row = evaluate(name, log, points, poses, args.workers, **kwargs)
             row["check"] = name + args.tag

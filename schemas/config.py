@@ -353,6 +353,11 @@ class VerifyConfig(Section):
                                      "earlier frame and the frames before it (submap_radius, submap_max_frames), "
                                      "built from the links refined so far: a scan-to-map front end, whose links "
                                      "drift less than scan-to-scan ones (README: links refined against submaps)")
+    link_bridge: bool = Field(False, description="2D laser: last, every consecutive-scan link still failed is "
+                              "bridged at constant velocity (the mean step of the measured links on either side), "
+                              "a guess for the odometry at a guess's noise in the pose graph, not for the submaps; "
+                              "off, a failed link cuts the odometry and verify's weak pairs across more than "
+                              "graph_weak_max_gaps of them are refused (README: bridged links)")
     link_predict_min_fit: float = Field(0.0, ge=0, le=1, description="2D laser: a consecutive-scan link still "
                                         "failed after the repair as ambiguous or too long (a corridor slid along) is "
                                         "predicted from its neighbours after the step prior (their mean step with the "

@@ -23,7 +23,7 @@ from stages.geometry.submaps import chain_links, lidar_submap_chunk
 from stages.geometry.paircheck2d import (NULL_NEAR_WINDOW, NULL_SEED, calibrate_planar, failure_warning, null_pairs,
                                          reason_counts, uses_correlative)
 
-VERSION = 15  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
+VERSION = 16  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser submaps + mirror null; 4: null scored by the margin;
 # 5: the null records likelihood and margin, both thresholds (null_thresholds.json); 6: 3D LiDAR threshold from a mirror null;
 # 7: panoramas' parallax reference; 8: 3D LiDAR local submaps, the null scored against them;
 # 9: 3D LiDAR under the null rule registers frames up to verify.lidar_registration_window apart; ICP's settle step
@@ -32,7 +32,8 @@ VERSION = 15  # 2: failed temporal checks no longer lower eps_i; 3: 2D laser sub
 # the prior would make fit worse keeps its pose; the 2D null's size is verify.planar_null_pairs; 12: ... and so does
 # one the prior would make longer than the step limit; 13: the 2D null's far half has its own margin threshold
 # (verify.graph_check); 14: failed links are predicted after the step prior (verify.link_predict_min_fit);
-# 15: held links refined against the submap of the frames before them (verify.link_submap_refine)
+# 15: held links refined against the submap of the frames before them (verify.link_submap_refine);
+# 16: failed links may be bridged at constant velocity (verify.link_bridge)
 SECTIONS = ("verify", "ingest")  # ingest: the voxel and normal settings 3D LiDAR submaps are prepared with
 
 SUBMAP_CHUNK_FRAMES = 250  # frames per submap task: 8 tasks for 2,000 frames, each carrying ~2 MB of clouds

@@ -134,9 +134,14 @@ def _scores_section(out: Path, frames_dir: Path, inputs: dict, decisions) -> dic
                        d.column("accepted").to_numpy(zero_copy_only=False)))
     calibration = inputs.get("calibration")
     if calibration is not None and (calibration / "temporal_checks.parquet").is_file():
+        from stages.geometry.link_reasons import is_bridged
+
         t = pq.read_table(calibration / "temporal_checks.parquet")
+        registered = t.column("ok").to_numpy(zero_copy_only=False)
+        if "reason" in t.schema.names:  # a bridged link is a guess where the registration failed
+            registered = registered & ~is_bridged(t)
         groups.append(("temporal pairs (calibrate)", t.column("score").to_numpy(zero_copy_only=False),
-                       np.zeros(0), t.column("ok").to_numpy(zero_copy_only=False)))
+                       np.zeros(0), registered))
     notes = ["Thresholds are per pair (from the two frames' calibration); the lines mark their median and "
              "5-95 % range. Temporal pairs are what the paper's eps_i comes from (ok = registered)."]
     manifest = calibration / "manifest.json" if calibration is not None else None

@@ -6,8 +6,16 @@ from __future__ import annotations
 import numpy as np
 
 PREDICTED_REASON = "predicted from the neighbouring links"  # paircheck2d.predict_links
+BRIDGED_REASON = "bridged at constant velocity"  # paircheck2d.bridge_links
 
 
 def is_predicted(links) -> np.ndarray:
-    """(L,) bool: the links of a temporal_checks table (pyarrow) that predict_links predicted."""
-    return np.array([r.startswith(PREDICTED_REASON) for r in links.column("reason").to_pylist()], dtype=bool)
+    """(L,) bool: the links of a temporal_checks table (pyarrow) that are a guess, not a measurement:
+    predicted (predict_links) or bridged (bridge_links)."""
+    return np.array([r.startswith((PREDICTED_REASON, BRIDGED_REASON)) for r in links.column("reason").to_pylist()],
+                    dtype=bool)
+
+
+def is_bridged(links) -> np.ndarray:
+    """(L,) bool: the links of a temporal_checks table that bridge_links filled in (failed as registrations)."""
+    return np.array([r.startswith(BRIDGED_REASON) for r in links.column("reason").to_pylist()], dtype=bool)

@@ -22,8 +22,8 @@ import numpy as np
 import pyarrow as pa
 
 from stages.geometry import correlative as co
-from stages.geometry.link_reasons import PREDICTED_REASON, is_predicted
-from stages.geometry.submaps import build_submap, chain_links, se2_inv
+from stages.geometry.link_reasons import BRIDGED_REASON, PREDICTED_REASON, is_predicted
+from stages.geometry.submaps import build_submap, chain_links, se2, se2_inv
 
 # A consecutive-scan registration scoring lower ends the submap chain there (CARMEN fhw / freiburg-campus:
 # 2 % of the links score below 0.52 / 0.35, the ones > 0.3 m off the corrected poses mostly below 0.4).
@@ -509,6 +509,47 @@ def refine_links_against_submaps(store: PlanarStore, links: pa.Table, radius: fl
     return with_relative_poses(links, poses), refined_count
 
 
+def bridge_links(links: pa.Table) -> tuple[pa.Table, int]:
+    """Every link still failed, bridged at constant velocity: each stretch of failed links (in one run) gets the
+    mean step, translation and heading, of the measured links on either side of it, flagged as a guess
+    (BRIDGED_REASON, its failure in brackets). A failed link otherwise cuts the odometry: the pose graph holds the
+    stretches on its two sides apart, and verify's weak pairs count as tied only where at most
+    verify.graph_weak_max_gaps failed links lie between their frames, so on freiburg-campus, whose 60 failed
+    links are spread over the drive, almost no revisit was. The robot did not stop there; the scans alone said too
+    little (turns outdoors, scans of a few dozen points). A bridged step is a guess, so the pose graph gives it
+    posegraph.PREDICTED_STEP_SIGMA_T / _R, the submaps end there (write_submaps) and the loud-failure counts
+    still count it failed (calibrate_planar). Links with no measured neighbour stay failed. Returns (links, how
+    many were bridged)."""
+    src = links.column("src").to_numpy()
+    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    measured = ok & ~is_predicted(links)
+    poses = np.array(links.column("relative_pose").to_pylist(), dtype=np.float64).reshape(-1, 4, 4)
+    rows = {name: links.column(name).to_pylist() for name in links.schema.names}
+    count, first = 0, 0
+    while first < len(src):
+        if ok[first]:
+            first += 1
+            continue
+        last = first
+        while last + 1 < len(src) and not ok[last + 1] and src[last + 1] == src[last] + 1:
+            last += 1
+        near = [j for j, end in ((first - 1, first), (last + 1, last))
+                if 0 <= j < len(src) and measured[j] and abs(int(src[j]) - int(src[end])) == 1]  # same run
+        if near:
+            turns = np.arctan2(poses[near, 1, 0], poses[near, 0, 0])
+            yaw = float(np.arctan2(np.sin(turns).sum(), np.cos(turns).sum()))  # the mean heading change
+            x, y = np.mean(poses[near][:, :2, 3], axis=0)
+            step = co.to_4x4(se2(float(x), float(y), yaw)).reshape(16).tolist()
+            for row in range(first, last + 1):
+                rows["ok"][row] = True
+                rows["reason"][row] = f"{BRIDGED_REASON} ({rows['reason'][row] or 'failed'})"
+                rows["yaw"][row] = yaw
+                rows["relative_pose"][row] = step
+                count += 1
+        first = last + 1
+    return pa.table(rows, schema=links.schema), count
+
+
 def typical_step(links: pa.Table) -> np.ndarray | None:
     """(2,) the median translation of the links that beat every other pose by LINK_REPAIR_MIN_MARGIN, in the
     earlier scan's frame (about 1 m straight ahead on the CARMEN logs), or None with fewer than
@@ -662,8 +703,9 @@ NULL_SEED = 0
 
 
 def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, progress=None) -> dict:
-    """Links, submaps and the mirror-null threshold of a 2D laser sequence; writes temporal_checks.parquet,
-    submap files and null_scores.npy into out. Returns {links (table), threshold, null_scores, summary}."""
+    """Links, submaps and the mirror-null threshold of a 2D laser sequence; writes temporal_checks.parquet (with
+    the bridged links, verify.link_bridge), submap files and null_scores.npy into out. Returns {links (the
+    measured links, a table), threshold, null_scores, summary}."""
     import pyarrow.parquet as pq
 
     from stages.geometry.paircheck import pairs_array, run_sharded
@@ -680,6 +722,9 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
                                        float(verify_cfg["link_predict_min_fit"]),
                                        *((float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]))
                                          if verify_cfg["link_submap_refine"] else (0.0, 0)))
+    settled = links  # the failure counts below are of the measured links
+    links, bridged = bridge_links(settled) if verify_cfg["link_bridge"] else (settled, 0)
+    link_summary["links_bridged"] = bridged
     pq.write_table(links, out / "temporal_checks.parquet")
     summary = write_submaps(store, links, float(verify_cfg["submap_radius"]), int(verify_cfg["submap_max_frames"]),
                             out)
@@ -701,9 +746,9 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
     thresholds["margin_far"] = null_threshold(values["margin"][far_apart(pairs, NULL_NEAR_WINDOW)],
                                               float(verify_cfg["graph_false_accept_rate"]))
     (out / "null_thresholds.json").write_text(json.dumps(thresholds))
-    ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)
+    ok = settled.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     linked = np.zeros(n, dtype=bool)
-    src = links.column("src").to_numpy()
+    src = settled.column("src").to_numpy()
     linked[src[ok]] = True
     linked[src[ok] + 1] = True
     quantiles = {name: {q: round(float(np.quantile(v, q)), 4) for q in (0.5, 0.9, 0.99, 1.0 - rate)} if len(v) else {}
@@ -714,7 +759,7 @@ def calibrate_planar(frames_dir: Path, verify_cfg: dict, out: Path, executor, pr
                    null_threshold_margin=round(thresholds["margin"], 4),
                    null_threshold_margin_far=round(thresholds["margin_far"], 4),
                    null_quantiles_likelihood=quantiles["likelihood"], null_quantiles_margin=quantiles["margin"],
-                   frames_unlinked=int((~linked).sum()), link_failures=reason_counts(links), **link_summary,
+                   frames_unlinked=int((~linked).sum()), link_failures=reason_counts(settled), **link_summary,
                    sensor_settings=store.meta["sensor_settings"])
-    return {"links": links, "threshold": threshold, "thresholds": thresholds, "null_scores": scores, "summary": summary,
+    return {"links": settled, "threshold": threshold, "thresholds": thresholds, "null_scores": scores, "summary": summary,
             "failed_frames": int((~linked).sum()), "frames": n}
