@@ -345,8 +345,10 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
 
     from schemas.config import VerifyConfig
     from stages.geometry import correlative as co
+    from stages.geometry.link_reasons import is_bridged
     from stages.geometry.paircheck2d import (append_check_row, bridge_links, planar_schema, is_predicted,
                                              settle_links)
+    from stages.geometry.posegraph import STEP_BRIDGED, STEP_MEASURED, STEP_PREDICTED
     from stages.geometry.sensor_settings import derive_settings, measure_scans
     from stages.geometry.submaps import voxelise_xy
 
@@ -385,13 +387,15 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
     link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     guessed = is_predicted(table)  # these carry the odometry but end the submaps, as in calibrate (write_submaps)
+    kinds = np.where(is_bridged(table), STEP_BRIDGED, np.where(guessed, STEP_PREDICTED, STEP_MEASURED))
     if oracle_poses is not None:
         steps = np.linalg.inv(oracle_poses[:-1]) @ oracle_poses[1:]
         links = steps[:, [0, 1, 3]][:, :, [0, 1, 3]]
         link_ok, guessed = np.ones(len(links), dtype=bool), np.zeros(len(links), dtype=bool)
+        kinds = np.zeros(len(links), dtype=np.int64)
     derived, p, scans, queries = pair_state
     return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
-            "submap_ok": link_ok & ~guessed, "links_predicted": int(guessed.sum()),
+            "submap_ok": link_ok & ~guessed, "step_kinds": kinds, "links_predicted": int(guessed.sum()),
             "radius": radius, "max_frames": max_frames, "fields": {},
             "link_score": np.array([m["likelihood"] for m in found])}
 
@@ -448,7 +452,7 @@ def graph_keeps(state, pairs: np.ndarray, transform: np.ndarray, strong: np.ndar
                                     max_gap=n)
     settings = ConsistencyConfig().model_dump(include=SEED_CHECK_KEYS)
     earlier = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4, 4)))
-    guessed = np.r_[False, state["link_ok"] & ~state["submap_ok"]]  # frames reached by a predicted link
+    guessed = np.r_[0, state["step_kinds"]]  # the kind of the step into each frame: predicted, bridged
     return keep_pairs(settings, odometry, gaps, runs, earlier, pairs, transform, strong, weak, check, order,
                       max_gaps, guessed)[0]
 

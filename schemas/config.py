@@ -312,7 +312,8 @@ class VerifyConfig(Section):
     graph_weak_max_gaps: int = Field(1, ge=0, description="graph_weak after: a weak pair whose frames at most this "
                                      "many failed links separate (in one run) counts as tied by the odometry: the "
                                      "pairs that cross a lone failed link check each other through the motion on "
-                                     "either side, stretches cut by many float (README)")
+                                     "either side, stretches cut by many float (README); with link_bridge on "
+                                     "(the default) a 2D laser link is cut only where no measured link is beside it")
     prior_translation: float = Field(1.0, gt=0, description="prior_check: metres between the matched and the "
                                      "predicted position")
     prior_rotation_deg: float = Field(10.0, gt=0, description="prior_check: degrees between the matched and the "
@@ -353,7 +354,7 @@ class VerifyConfig(Section):
                                      "earlier frame and the frames before it (submap_radius, submap_max_frames), "
                                      "built from the links refined so far: a scan-to-map front end, whose links "
                                      "drift less than scan-to-scan ones (README: links refined against submaps)")
-    link_bridge: bool = Field(False, description="2D laser: last, every consecutive-scan link still failed is "
+    link_bridge: bool = Field(True, description="2D laser: last, every consecutive-scan link still failed is "
                               "bridged at constant velocity (the mean step of the measured links on either side), "
                               "a guess for the odometry at a guess's noise in the pose graph, not for the submaps; "
                               "off, a failed link cuts the odometry and verify's weak pairs across more than "

@@ -16,8 +16,8 @@ import pytest
 
 from stages.geometry import correlative as co
 from stages.geometry.paircheck2d import (LINK_MAX_STEP_RATIO, LINK_REPAIR_MIN_MARGIN, NULL_NEAR_WINDOW, NULL_SEED,
-                                         apply_step_prior, failure_warning, far_apart, mark_weak_links, null_pairs,
-                                         null_threshold, planar_schema, predict_links,
+                                         apply_step_prior, bridge_links, failure_warning, far_apart, mark_weak_links,
+                                         null_pairs, null_threshold, planar_schema, predict_links,
                                          refine_links_against_submaps, repair_links, settle_links)
 from stages.geometry.sensor_settings import derive_settings, measure_scans
 from stages.geometry.submaps import build_submap, se2, se2_inv, submap_members, transform_xy, voxelise_xy
@@ -362,6 +362,40 @@ def test_links_refined_against_the_submap_of_the_frames_before_them(world):
     assert np.allclose(refined.column("yaw").to_numpy(), np.arctan2(out[:, 1, 0], out[:, 0, 0]))
 
 
+def test_failed_links_are_bridged_at_the_measured_neighbours_constant_velocity(tmp_path):
+    from stages.geometry.link_reasons import BRIDGED_REASON, is_bridged, is_predicted
+    from stages.geometry.posegraph import STEP_BRIDGED, STEP_PREDICTED
+    from stages.io.odometry import predicted_steps
+
+    rel = np.stack([se2(1.0, 0.0, 0.1)] * 12)
+    rel[5], rel[8] = se2(0.8, 0.2, 0.3), se2(1.1, -0.1, 0.05)
+    ok = np.ones(12, bool)
+    ok[[3, 4, 7, 11]] = False  # a stretch of two, one beside a prediction, the last
+    table = _with_reasons(_links_table(rel, ok), {6: "predicted from the neighbouring links (line fit 0.90, matched "
+                                                      "0.80)"})
+    bridged, count = bridge_links(table)
+    out = np.array(bridged.column("relative_pose").to_pylist()).reshape(-1, 4, 4)
+    assert count == 4 and bridged.column("ok").to_pylist() == [True] * 12
+    for row in (3, 4):  # the mean of links 2 and 5, on either side of the stretch
+        np.testing.assert_allclose(co.to_3x3(out[row]), se2(0.9, 0.1, 0.2), atol=1e-9)
+    for row in (7, 11):  # one measured neighbour each: link 6 is a guess itself
+        np.testing.assert_allclose(co.to_3x3(out[row]), rel[row + 1 if row == 7 else row - 1], atol=1e-9)
+    assert bridged.column("reason")[3].as_py() == f"{BRIDGED_REASON} (weak)"
+    assert is_bridged(bridged).tolist() == [r in (3, 4, 7, 11) for r in range(12)]
+    assert is_predicted(bridged).tolist() == [r in (3, 4, 6, 7, 11) for r in range(12)]
+    held = ~np.isin(np.arange(12), [3, 4, 7, 11])
+    np.testing.assert_allclose(out[held], np.array(table.column("relative_pose").to_pylist()).reshape(-1, 4, 4)[held])
+    pq.write_table(bridged, tmp_path / "temporal_checks.parquet")  # the pose graph gives them a guess's noise
+    kinds = predicted_steps("registrations", tmp_path, 13)  # the kind of the step into each frame
+    assert np.flatnonzero(kinds).tolist() == [4, 5, 7, 8, 12]
+    assert kinds[7] == STEP_PREDICTED and (kinds[[4, 5, 8, 12]] == STEP_BRIDGED).all()
+    # across a run's end (no link between frames 2 and 3) nothing is borrowed; with no measured link, no bridge
+    split = _links_table(rel[:4], np.array([True, True, False, False]))
+    split = split.set_column(0, "src", pa.array([0, 1, 3, 4], split.schema.field("src").type))
+    assert bridge_links(split)[1] == 0
+    assert bridge_links(_links_table(rel[:3], np.zeros(3, bool)))[1] == 0
+
+
 def test_the_step_prior_does_not_move_a_robot_that_stood_still():
     # a corridor with door frames every 4 m: the robot drives 1 m steps, then stands at x = 20 for 5 scans;
     # the frames the robot sees pin the standing links at zero, so the prior toward 1 m must leave them
@@ -501,6 +535,7 @@ def test_stages_calibrate_and_verify_a_2d_laser_log(world, tmp_path, caplog):
     assert meta["sensor_settings"]["planar"] and meta["sensor_settings"]["voxel"] < 0.3
     summary = calibrate.main(conf, {"frames": frames}, cal, _env())
     assert summary["matcher"] == "correlative" and summary["frames_unlinked"] == 0
+    assert summary["links_bridged"] == sum(summary["link_failures"].values())  # every failed link, still counted
     n = len(poses)
     half = n // 2
     xy = poses[:, :2]

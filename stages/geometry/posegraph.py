@@ -62,6 +62,22 @@ PLANAR_GAP_SIGMA_R = 0.7
 # degrees in rotation. Far below a flip: closures on the two sides of a guess turned end for end disagree.
 PREDICTED_STEP_SIGMA_T = 0.5
 PREDICTED_STEP_SIGMA_R = 0.35
+# Steps bridged at constant velocity over a failed link (verify.link_bridge, paircheck2d.bridge_links): the robot
+# moved about a step (freiburg-campus' 60 bridges: 0.24 m median, 1.24 m at most off the corrected poses), but
+# nothing measured its turn, and a robot that turns on the spot turns 90-180 degrees in one step: the heading
+# is as open as a gap's.
+BRIDGED_STEP_SIGMA_T = PREDICTED_STEP_SIGMA_T
+BRIDGED_STEP_SIGMA_R = PLANAR_GAP_SIGMA_R
+# What a step of the odometry is (odometry.predicted_steps' kinds): measured, predicted, bridged
+STEP_MEASURED, STEP_PREDICTED, STEP_BRIDGED = 0, 1, 2
+
+
+def guess_sigmas(kinds: np.ndarray, measured_t: float, measured_r: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sigma_t, sigma_r), each like kinds: a step's noise by its kind (STEP_*), measured ones at the given."""
+    kinds = np.asarray(kinds, dtype=np.int64)
+    sigma_t = np.choose(kinds, [measured_t, PREDICTED_STEP_SIGMA_T, BRIDGED_STEP_SIGMA_T])
+    sigma_r = np.choose(kinds, [measured_r, PREDICTED_STEP_SIGMA_R, BRIDGED_STEP_SIGMA_R])
+    return np.asarray(sigma_t, dtype=np.float64), np.asarray(sigma_r, dtype=np.float64)
 
 
 def noise_from(cfg: dict) -> Noise:
@@ -177,8 +193,8 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
     of freedom in the plane, 6 in 3D). Its covariance: both closures' noise plus the odometry drift over the
     steps between them (s steps: s * odom_t^2 in translation, s * odom_r^2 in rotation, and the rotation
     drift acting on the lever arm: s * odom_r^2 * L^2 with L the distance spanned; a systematic heading
-    drift odom_bias_r adds (s * odom_bias_r)^2 to the rotation drift; guessed (N,) bool, the steps into
-    frames that were predicted rather than measured, count at PREDICTED_STEP_SIGMA_T / _R instead). Pairs whose
+    drift odom_bias_r adds (s * odom_bias_r)^2 to the rotation drift; guessed (N,) the kind of the step into
+    each frame (STEP_*, bool: predicted), a guessed one counts at its guess_sigmas instead). Pairs whose
     frames lie in different runs cannot be tested (no odometry between them) and count as consistent."""
     from scipy.stats import chi2
 
@@ -193,7 +209,10 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
     Wi = invert_se3(W)
     pj = X[dst, :3, 3]
     path = _path_length(X)
-    guesses = np.cumsum(np.zeros(len(X), dtype=np.int64) if guessed is None else np.asarray(guessed, dtype=np.int64))
+    kinds = np.zeros(len(X), dtype=np.int64) if guessed is None else np.asarray(guessed, dtype=np.int64)
+    sigma_t, sigma_r = guess_sigmas(kinds, noise.odom_t, noise.odom_r)
+    # the variance the guessed steps add over a measured one's, summed along the chain
+    extra_t, extra_r = np.cumsum(sigma_t ** 2 - noise.odom_t ** 2), np.cumsum(sigma_r ** 2 - noise.odom_r ** 2)
     t_dims, r_dims = (2, 1) if dof == 3 else (3, 3)
     limit_full = chi2.ppf(probability, t_dims + r_dims)
     limit_rot = chi2.ppf(probability, r_dims)
@@ -210,13 +229,12 @@ def pairwise_consistency(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray,
         err_r = _angle(R)
         steps = (np.abs(src[a, None] - src[None, :]) + np.abs(dst[a, None] - dst[None, :])).astype(np.float64)
         lever = np.maximum(np.abs(path[src[a], None] - path[None, src]), np.abs(path[dst[a], None] - path[None, dst]))
-        g = (np.abs(guesses[src[a], None] - guesses[None, src]) +
-             np.abs(guesses[dst[a], None] - guesses[None, dst])).astype(np.float64)  # guessed steps among them
-        rot_drift = (steps * noise.odom_r ** 2 + g * (PREDICTED_STEP_SIGMA_R ** 2 - noise.odom_r ** 2) +
-                     (steps * noise.odom_bias_r) ** 2)
+        g_r = (np.abs(extra_r[src[a], None] - extra_r[None, src]) +
+               np.abs(extra_r[dst[a], None] - extra_r[None, dst]))  # what the guessed steps among them add
+        g_t = np.abs(extra_t[src[a], None] - extra_t[None, src]) + np.abs(extra_t[dst[a], None] - extra_t[None, dst])
+        rot_drift = steps * noise.odom_r ** 2 + g_r + (steps * noise.odom_bias_r) ** 2
         var_r = 2 * noise.closure_r ** 2 + rot_drift
-        var_t = (2 * noise.closure_t ** 2 + steps * noise.odom_t ** 2 +
-                 g * (PREDICTED_STEP_SIGMA_T ** 2 - noise.odom_t ** 2) + rot_drift * lever ** 2)
+        var_t = 2 * noise.closure_t ** 2 + steps * noise.odom_t ** 2 + g_t + rot_drift * lever ** 2
         if dof == 3:
             err_t = err_t[..., :2]
         m_r = err_r ** 2 / var_r  # in 3D, angle^2 = the squared norm of the rotation vector
@@ -337,7 +355,8 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     Odometry steps X_i^-1 X_{i+1} (same run) and a prior on each run's first frame are known inliers
     (weak_steps (N-1,) True: a step the odometry does not know, e.g. no registration; it gets a loose
     noise so that closures place the frames after it: PLANAR_GAP_SIGMA_T / _R in 3-DoF, free in 6-DoF;
-    guessed_steps (N-1,) True: a step predicted, not measured, PREDICTED_STEP_SIGMA_T / _R); the
+    guessed_steps (N-1,) a step's kind (STEP_*; bool: predicted): a guess, not a measurement, at its
+    guess_sigmas); the
     closures are weighed by GNC with a truncated-least-squares loss whose inlier threshold is the
     chi-square bound at `probability`. robust=False: plain Levenberg-Marquardt, every weight 1.
     initial_poses: where the solver starts (default: the odometry itself). mu_step: GNC's graduation factor.
@@ -379,13 +398,15 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     # stretch with few closures turned as a whole (freiburg-campus, README)
     unknown_step = diag(_sigmas(*((PLANAR_GAP_SIGMA_T, PLANAR_GAP_SIGMA_R) if dof == 3 else (100.0, math.pi)), dof))
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
-    guessed = np.zeros(max(n - 1, 0), dtype=bool) if guessed_steps is None else np.asarray(guessed_steps, dtype=bool)
-    guessed_step = diag(_sigmas(PREDICTED_STEP_SIGMA_T, PREDICTED_STEP_SIGMA_R, dof))
+    guessed = (np.zeros(max(n - 1, 0), dtype=np.int64) if guessed_steps is None
+               else np.asarray(guessed_steps, dtype=np.int64))
+    guessed_noise = {STEP_PREDICTED: diag(_sigmas(PREDICTED_STEP_SIGMA_T, PREDICTED_STEP_SIGMA_R, dof)),
+                     STEP_BRIDGED: diag(_sigmas(BRIDGED_STEP_SIGMA_T, BRIDGED_STEP_SIGMA_R, dof))}
     steps = invert_se3(X[:-1]) @ X[1:]
     for i in range(n - 1):
         if runs[i] == runs[i + 1]:
             known.append(graph.size())
-            step_noise = unknown_step if weak[i] else guessed_step if guessed[i] else odo_noise
+            step_noise = unknown_step if weak[i] else guessed_noise[int(guessed[i])] if guessed[i] else odo_noise
             graph.add(Between(i, i + 1, _gtsam_pose(steps[i], dof), step_noise))
     full = diag(_sigmas(noise.closure_t, noise.closure_r, dof))
     rot = diag(_sigmas(1e3, noise.closure_r, dof))  # translation unknown: effectively unconstrained
@@ -480,7 +501,7 @@ def check_closures(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relat
     runs = np.zeros(n, dtype=np.int64) if runs is None else np.asarray(runs, dtype=np.int64)
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
     segments = odometry_segments(runs, np.concatenate([[False], weak])[:n])
-    guessed = None if guessed_steps is None else np.concatenate([[False], np.asarray(guessed_steps, dtype=bool)])[:n]
+    guessed = None if guessed_steps is None else np.concatenate([[0], np.asarray(guessed_steps, dtype=np.int64)])[:n]
     if method in ("pcm+gnc", "pcm") and k:
         t0 = time.perf_counter()
         adjacency = pairwise_consistency(X, src, dst, Z, noise, dof=dof, rotation_only=rot_only,
@@ -517,7 +538,7 @@ def check_with(settings: dict, odometry: np.ndarray, gaps: np.ndarray, runs: np.
                guessed: np.ndarray | None = None) -> np.ndarray:
     """(K,) bool: the closures check_closures keeps under the consistency stage's method and noise settings
     (settings: its method, probability and noise keys), gaps (N,) the frames without a registration,
-    trusted (K,) the closures taken as inliers, guessed (N,) the frames reached by a predicted step."""
+    trusted (K,) the closures taken as inliers, guessed (N,) the kind of the step into each frame (STEP_*)."""
     return check_closures(odometry, src, dst, relative, noise=noise_from(settings), dof=dof, method=settings["method"],
                           probability=settings["probability"], runs=runs, weak_steps=gaps[1:], finish=False,
                           trusted=trusted, guessed_steps=None if guessed is None else guessed[1:]).consistent

@@ -68,19 +68,21 @@ def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: n
 
 
 def predicted_steps(source: str, calibration: Path | None, n: int) -> np.ndarray | None:
-    """(N,) bool: frames reached from the previous one by a consecutive-scan link that calibrate predicted
-    (verify.link_predict_min_fit) rather than registered, when the odometry (odometry_of's source) is the
-    chained registrations, else None; the pose graph gives those steps a guess's noise
-    (posegraph.PREDICTED_STEP_SIGMA_T / _R)."""
-    from stages.geometry.link_reasons import is_predicted
+    """(N,) int8: the kind of the step into each frame (posegraph.STEP_*): a consecutive-scan link that calibrate
+    predicted (verify.link_predict_min_fit) or bridged (verify.link_bridge) rather than registered, when the
+    odometry (odometry_of's source) is the chained registrations, else None; the pose graph gives those steps
+    a guess's noise (posegraph.guess_sigmas)."""
+    from stages.geometry.link_reasons import is_bridged, is_predicted
+    from stages.geometry.posegraph import STEP_BRIDGED, STEP_PREDICTED
 
     path = None if calibration is None else calibration / "temporal_checks.parquet"
     if source != "registrations" or path is None or not path.is_file():
         return None
-    out = np.zeros(n, dtype=bool)
+    out = np.zeros(n, dtype=np.int8)
     checks = pq.read_table(path)
     if "reason" not in checks.schema.names:
         return out
-    guessed = is_predicted(checks)
-    out[checks.column("dst").to_numpy()[guessed]] = True
+    dst = checks.column("dst").to_numpy()
+    out[dst[is_predicted(checks)]] = STEP_PREDICTED
+    out[dst[is_bridged(checks)]] = STEP_BRIDGED
     return out
