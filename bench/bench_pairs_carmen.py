@@ -345,10 +345,9 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
 
     from schemas.config import VerifyConfig
     from stages.geometry import correlative as co
-    from stages.geometry.link_reasons import is_bridged
+    from stages.geometry.link_reasons import STEP_MEASURED, step_kinds
     from stages.geometry.paircheck2d import (append_check_row, bridge_links, planar_schema, is_predicted,
                                              settle_links)
-    from stages.geometry.posegraph import STEP_BRIDGED, STEP_MEASURED, STEP_PREDICTED
     from stages.geometry.sensor_settings import derive_settings, measure_scans
     from stages.geometry.submaps import voxelise_xy
 
@@ -387,12 +386,12 @@ def _corr_prepare(points, link_min: float, radius: float, max_frames: int, param
     links = poses[:, [0, 1, 3]][:, :, [0, 1, 3]] if len(poses) else np.zeros((0, 3, 3))
     link_ok = table.column("ok").to_numpy(zero_copy_only=False).astype(bool)
     guessed = is_predicted(table)  # these carry the odometry but end the submaps, as in calibrate (write_submaps)
-    kinds = np.where(is_bridged(table), STEP_BRIDGED, np.where(guessed, STEP_PREDICTED, STEP_MEASURED))
+    kinds = step_kinds(table)
     if oracle_poses is not None:
         steps = np.linalg.inv(oracle_poses[:-1]) @ oracle_poses[1:]
         links = steps[:, [0, 1, 3]][:, :, [0, 1, 3]]
         link_ok, guessed = np.ones(len(links), dtype=bool), np.zeros(len(links), dtype=bool)
-        kinds = np.zeros(len(links), dtype=np.int64)
+        kinds = np.full(len(links), STEP_MEASURED)
     derived, p, scans, queries = pair_state
     return {"p": p, "derived": derived, "scans": scans, "queries": queries, "links": links, "link_ok": link_ok,
             "submap_ok": link_ok & ~guessed, "step_kinds": kinds, "links_predicted": int(guessed.sum()),

@@ -364,7 +364,7 @@ def test_links_refined_against_the_submap_of_the_frames_before_them(world):
 
 def test_failed_links_are_bridged_at_the_measured_neighbours_constant_velocity(tmp_path):
     from stages.geometry.link_reasons import BRIDGED_REASON, is_bridged, is_predicted
-    from stages.geometry.posegraph import STEP_BRIDGED, STEP_PREDICTED
+    from stages.geometry.link_reasons import STEP_BRIDGED, STEP_PREDICTED
     from stages.io.odometry import predicted_steps
 
     rel = np.stack([se2(1.0, 0.0, 0.1)] * 12)

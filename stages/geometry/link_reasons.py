@@ -7,6 +7,8 @@ import numpy as np
 
 PREDICTED_REASON = "predicted from the neighbouring links"  # paircheck2d.predict_links
 BRIDGED_REASON = "bridged at constant velocity"  # paircheck2d.bridge_links
+# What a link is as a step of the odometry (posegraph's noise by kind): measured, predicted, bridged
+STEP_MEASURED, STEP_PREDICTED, STEP_BRIDGED = 0, 1, 2
 
 
 def is_predicted(links) -> np.ndarray:
@@ -19,3 +21,10 @@ def is_predicted(links) -> np.ndarray:
 def is_bridged(links) -> np.ndarray:
     """(L,) bool: the links of a temporal_checks table that bridge_links filled in (failed as registrations)."""
     return np.array([r.startswith(BRIDGED_REASON) for r in links.column("reason").to_pylist()], dtype=bool)
+
+
+def step_kinds(links) -> np.ndarray:
+    """(L,) int8: each link's kind as a step of the odometry (STEP_MEASURED / _PREDICTED / _BRIDGED)."""
+    out = np.where(is_predicted(links), STEP_PREDICTED, STEP_MEASURED).astype(np.int8)
+    out[is_bridged(links)] = STEP_BRIDGED
+    return out

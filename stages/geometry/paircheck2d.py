@@ -517,8 +517,9 @@ def bridge_links(links: pa.Table) -> tuple[pa.Table, int]:
     verify.graph_weak_max_gaps failed links lie between their frames, so on freiburg-campus, whose 60 failed
     links are spread over the drive, almost no revisit was. The robot did not stop there; the scans alone said too
     little (turns outdoors, scans of a few dozen points). A bridged step is a guess, so the pose graph gives it
-    a guess's translation noise and a gap's heading noise (posegraph.STEP_BRIDGED: a robot may turn on the spot),
-    the submaps end there (write_submaps) and the loud-failure counts still count it failed (calibrate_planar).
+    a guess's translation noise and a gap's heading noise (posegraph.GUESS_SIGMAS: a robot may turn on the
+    spot), the submaps end there (write_submaps) and the loud-failure counts still count it failed
+    (calibrate_planar).
     Links with no measured neighbour stay failed. Returns (links, how many were bridged)."""
     src = links.column("src").to_numpy()
     ok = links.column("ok").to_numpy(zero_copy_only=False).astype(bool)

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from stages.geometry.link_reasons import STEP_BRIDGED, STEP_PREDICTED
 from stages.geometry.se3 import invert_se3
 
 METHODS = ("pcm+gnc", "gnc", "pcm", "none")
@@ -68,15 +69,16 @@ PREDICTED_STEP_SIGMA_R = 0.35
 # is as open as a gap's.
 BRIDGED_STEP_SIGMA_T = PREDICTED_STEP_SIGMA_T
 BRIDGED_STEP_SIGMA_R = PLANAR_GAP_SIGMA_R
-# What a step of the odometry is (odometry.predicted_steps' kinds): measured, predicted, bridged
-STEP_MEASURED, STEP_PREDICTED, STEP_BRIDGED = 0, 1, 2
+# a guessed step's (metres, radians) by its kind (link_reasons.step_kinds, odometry.predicted_steps)
+GUESS_SIGMAS = {STEP_PREDICTED: (PREDICTED_STEP_SIGMA_T, PREDICTED_STEP_SIGMA_R),
+                STEP_BRIDGED: (BRIDGED_STEP_SIGMA_T, BRIDGED_STEP_SIGMA_R)}
 
 
 def guess_sigmas(kinds: np.ndarray, measured_t: float, measured_r: float) -> tuple[np.ndarray, np.ndarray]:
     """(sigma_t, sigma_r), each like kinds: a step's noise by its kind (STEP_*), measured ones at the given."""
     kinds = np.asarray(kinds, dtype=np.int64)
-    sigma_t = np.choose(kinds, [measured_t, PREDICTED_STEP_SIGMA_T, BRIDGED_STEP_SIGMA_T])
-    sigma_r = np.choose(kinds, [measured_r, PREDICTED_STEP_SIGMA_R, BRIDGED_STEP_SIGMA_R])
+    sigma_t = np.choose(kinds, [measured_t, *(GUESS_SIGMAS[k][0] for k in (STEP_PREDICTED, STEP_BRIDGED))])
+    sigma_r = np.choose(kinds, [measured_r, *(GUESS_SIGMAS[k][1] for k in (STEP_PREDICTED, STEP_BRIDGED))])
     return np.asarray(sigma_t, dtype=np.float64), np.asarray(sigma_r, dtype=np.float64)
 
 
@@ -400,8 +402,7 @@ def optimise(odometry: np.ndarray, src: np.ndarray, dst: np.ndarray, relative: n
     weak = np.zeros(max(n - 1, 0), dtype=bool) if weak_steps is None else np.asarray(weak_steps, dtype=bool)
     guessed = (np.zeros(max(n - 1, 0), dtype=np.int64) if guessed_steps is None
                else np.asarray(guessed_steps, dtype=np.int64))
-    guessed_noise = {STEP_PREDICTED: diag(_sigmas(PREDICTED_STEP_SIGMA_T, PREDICTED_STEP_SIGMA_R, dof)),
-                     STEP_BRIDGED: diag(_sigmas(BRIDGED_STEP_SIGMA_T, BRIDGED_STEP_SIGMA_R, dof))}
+    guessed_noise = {kind: diag(_sigmas(t, r, dof)) for kind, (t, r) in GUESS_SIGMAS.items()}
     steps = invert_se3(X[:-1]) @ X[1:]
     for i in range(n - 1):
         if runs[i] == runs[i + 1]:

@@ -68,12 +68,11 @@ def odometry_of(choice: str, frames_dir: Path, calibration: Path | None, runs: n
 
 
 def predicted_steps(source: str, calibration: Path | None, n: int) -> np.ndarray | None:
-    """(N,) int8: the kind of the step into each frame (posegraph.STEP_*): a consecutive-scan link that calibrate
+    """(N,) int8: the kind of the step into each frame (link_reasons.step_kinds): a consecutive-scan link that calibrate
     predicted (verify.link_predict_min_fit) or bridged (verify.link_bridge) rather than registered, when the
     odometry (odometry_of's source) is the chained registrations, else None; the pose graph gives those steps
     a guess's noise (posegraph.guess_sigmas)."""
-    from stages.geometry.link_reasons import is_bridged, is_predicted
-    from stages.geometry.posegraph import STEP_BRIDGED, STEP_PREDICTED
+    from stages.geometry.link_reasons import step_kinds
 
     path = None if calibration is None else calibration / "temporal_checks.parquet"
     if source != "registrations" or path is None or not path.is_file():
@@ -82,7 +81,5 @@ def predicted_steps(source: str, calibration: Path | None, n: int) -> np.ndarray
     checks = pq.read_table(path)
     if "reason" not in checks.schema.names:
         return out
-    dst = checks.column("dst").to_numpy()
-    out[dst[is_predicted(checks)]] = STEP_PREDICTED
-    out[dst[is_bridged(checks)]] = STEP_BRIDGED
+    out[checks.column("dst").to_numpy()] = step_kinds(checks)
     return out
